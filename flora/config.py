@@ -1,0 +1,408 @@
+"""Typed, validated trial configuration (style rule 5).
+
+Every field is validated at construction; YAML files, ``--set key=value`` overrides and sweep
+``parameters`` all name the same fields by dotted path (``adapter.rank``, ``query.budget``), so
+each name exists once. Errors are :class:`~flora.errors.ConfigError` carrying that dotted path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+from flora.errors import ConfigError
+
+# ---------------------------------------------------------------------------------------------
+# Methods = (adapter, scheme) pairs (issue #3, item 5). Any other pair may be given explicitly.
+METHODS: dict[str, tuple[str, str]] = {
+    "flora": ("lora", "supervised"),
+    "finetune": ("full", "supervised"),
+    "surf": ("full", "surf"),
+    "flora+surf": ("lora", "surf"),
+    "cotrain": ("full", "cotrain"),
+}
+ADAPTERS = ("lora", "full")
+SCHEMES = ("supervised", "surf", "cotrain")
+SELECTORS = ("uniform", "disagreement", "entropy")
+
+
+def _check(cond: bool, key: str, message: str) -> None:
+    if not cond:
+        raise ConfigError(key, message)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Which task, and which style the user wants."""
+
+    name: str = "walker-walk"  # a task name or alias from `flora env list`
+    style: str = ""  # a style name of that task; "" = the task's default (the paper's table)
+    style_weight: float = 1.0  # oracle target per step = original + style_weight * style
+
+    def validate(self, prefix: str) -> None:
+        from flora.envs import registry  # local: envs import mujoco, config must stay cheap
+
+        try:
+            spec = registry.spec(self.name)
+        except KeyError as exc:
+            raise ConfigError(f"{prefix}name", str(exc.args[0])) from None
+        if self.style and self.style not in spec.styles:
+            raise ConfigError(f"{prefix}style", f"unknown style {self.style!r} for {spec.name}; choose from {list(spec.styles)}")
+
+
+@dataclass(frozen=True)
+class BankConfig:
+    """The frozen segment bank of the offline tier. Built on first use and cached by content hash."""
+
+    path: str = ""  # an existing bank file; "" = collect (and cache) one from the fields below
+    steps: int = 30_000
+    policy: str = "noisy"  # random | noisy
+    seed: int = 0
+    holdout: float = 0.2  # fraction of episodes kept for ground-truth evaluation only
+
+    def validate(self, prefix: str) -> None:
+        _check(self.steps > 0, f"{prefix}steps", f"must be > 0, got {self.steps}")
+        _check(self.policy in ("random", "noisy"), f"{prefix}policy", f"must be random or noisy, got {self.policy!r}")
+        _check(0.0 < self.holdout < 1.0, f"{prefix}holdout", f"must be in (0, 1), got {self.holdout}")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The reward ensemble (reference architecture, algorithms.md §1) and its optimiser."""
+
+    ensemble: int = 3
+    hidden: int = 256
+    layers: int = 3
+    lr: float = 3e-4
+    batch_pairs: int = 128
+    epochs: int = 50  # passes over the labelled set per feedback round
+    early_stop_acc: float = 0.97  # stop a round once mean training accuracy > this; 0 disables (reference: 0.97)
+    label_margin: float = 0.0  # soft labels: target = onehot * (1 - 2m) + m
+
+    def validate(self, prefix: str) -> None:
+        _check(self.ensemble >= 1, f"{prefix}ensemble", f"must be >= 1, got {self.ensemble}")
+        _check(self.hidden >= 1, f"{prefix}hidden", f"must be >= 1, got {self.hidden}")
+        _check(self.layers >= 1, f"{prefix}layers", f"must be >= 1, got {self.layers}")
+        _check(self.lr > 0, f"{prefix}lr", f"must be > 0, got {self.lr}")
+        _check(self.batch_pairs >= 1, f"{prefix}batch_pairs", f"must be >= 1, got {self.batch_pairs}")
+        _check(self.epochs >= 1, f"{prefix}epochs", f"must be >= 1, got {self.epochs}")
+        _check(0.0 <= self.early_stop_acc <= 1.0, f"{prefix}early_stop_acc", f"must be in [0, 1], got {self.early_stop_acc}")
+        _check(0.0 <= self.label_margin < 0.5, f"{prefix}label_margin", f"must be in [0, 0.5), got {self.label_margin}")
+
+
+@dataclass(frozen=True)
+class AdapterConfig:
+    """What trains. ``kind`` "" = taken from ``method``."""
+
+    kind: str = ""
+    rank: int = 16
+    alpha: float = 16.0  # LoRA scale = alpha / rank
+    targets: str = "hidden"  # hidden | all | comma-separated Linear indices ("0,2")
+
+    def validate(self, prefix: str, width: int = 256) -> None:
+        _check(self.kind in ("",) + ADAPTERS, f"{prefix}kind", f"unknown adapter {self.kind!r}; choose from {list(ADAPTERS)}")
+        _check(self.rank > 0, f"{prefix}rank", f"must be > 0, got {self.rank}")
+        _check(self.rank <= width, f"{prefix}rank", f"must be <= the layer width {width}, got {self.rank}")
+        _check(self.alpha > 0, f"{prefix}alpha", f"must be > 0, got {self.alpha}")
+        if self.targets not in ("hidden", "all"):
+            try:
+                [int(t) for t in self.targets.split(",")]
+            except ValueError:
+                raise ConfigError(f"{prefix}targets", f"must be hidden, all or Linear indices like '0,1', got {self.targets!r}") from None
+
+
+@dataclass(frozen=True)
+class SchemeConfig:
+    """How labels are used. ``kind`` "" = taken from ``method``. SURF defaults: algorithms.md §6.1."""
+
+    kind: str = ""
+    surf_tau: float = 0.99  # pseudo-label confidence threshold
+    surf_mu: float = 4.0  # unlabelled : labelled batch ratio
+    surf_lambda: float = 1.0  # weight of the pseudo-label loss
+    surf_crop: int = 5  # stored segments are segment + 2 * crop long; crop length ~ U{L-crop .. L+crop}
+    surf_unlabelled_ratio: int = 10  # unlabelled pairs drawn per labelled query (never sent to the oracle)
+    cotrain_weight: float = 1.0  # weight of the D_orig loss in co-training
+
+    def validate(self, prefix: str) -> None:
+        _check(self.kind in ("",) + SCHEMES, f"{prefix}kind", f"unknown scheme {self.kind!r}; choose from {list(SCHEMES)}")
+        _check(0.5 <= self.surf_tau <= 1.0, f"{prefix}surf_tau", f"must be in [0.5, 1], got {self.surf_tau}")
+        _check(self.surf_mu > 0, f"{prefix}surf_mu", f"must be > 0, got {self.surf_mu}")
+        _check(self.surf_lambda >= 0, f"{prefix}surf_lambda", f"must be >= 0, got {self.surf_lambda}")
+        _check(self.surf_crop >= 0, f"{prefix}surf_crop", f"must be >= 0, got {self.surf_crop}")
+        _check(self.surf_unlabelled_ratio >= 1, f"{prefix}surf_unlabelled_ratio", f"must be >= 1, got {self.surf_unlabelled_ratio}")
+        _check(self.cotrain_weight >= 0, f"{prefix}cotrain_weight", f"must be >= 0, got {self.cotrain_weight}")
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Which pairs are asked, and how many (the preference budget)."""
+
+    budget: int = 100  # oracle labels for the new style; every asked pair counts
+    rounds: int = 5  # feedback rounds; each asks ~budget/rounds pairs, then trains
+    segment: int = 50
+    selector: str = "disagreement"
+    large_batch: int = 10  # candidates = large_batch * pairs asked
+
+    def validate(self, prefix: str) -> None:
+        _check(self.budget > 0, f"{prefix}budget", f"must be > 0, got {self.budget}")
+        _check(self.rounds >= 1, f"{prefix}rounds", f"must be >= 1, got {self.rounds}")
+        _check(self.rounds <= self.budget, f"{prefix}rounds", f"must be <= budget ({self.budget}), got {self.rounds}")
+        _check(self.segment >= 2, f"{prefix}segment", f"must be >= 2, got {self.segment}")
+        _check(self.selector in SELECTORS, f"{prefix}selector", f"unknown selector {self.selector!r}; choose from {list(SELECTORS)}")
+        _check(self.large_batch >= 1, f"{prefix}large_batch", f"must be >= 1, got {self.large_batch}")
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    """The B-Pref scripted teacher (algorithms.md §2.1). Defaults = FLoRA's "mistake" teacher."""
+
+    beta: float = -1.0  # <= 0: rational; > 0: Bradley-Terry sampling with this inverse temperature
+    gamma: float = 1.0  # myopia; the most recent step has weight 1
+    eps_mistake: float = 0.1
+    eps_skip: float = 0.0
+    eps_equal: float = 0.0
+
+    def validate(self, prefix: str) -> None:
+        _check(0.0 < self.gamma <= 1.0, f"{prefix}gamma", f"must be in (0, 1], got {self.gamma}")
+        for name in ("eps_mistake", "eps_skip", "eps_equal"):
+            v = getattr(self, name)
+            _check(0.0 <= v <= 1.0, f"{prefix}{name}", f"must be in [0, 1], got {v}")
+
+
+@dataclass(frozen=True)
+class Psi0Config:
+    """The pretrained reward ψ0. ``path`` "" = pretrain one on the bank (cached by content hash)."""
+
+    path: str = ""  # a flora checkpoint dir, or a folder of reference `*_reward_model_{i}.pt` files
+    queries: int = 500  # original-reward preferences used to pretrain ψ0 (and stored as D_orig)
+
+    def validate(self, prefix: str) -> None:
+        _check(self.queries > 0, f"{prefix}queries", f"must be > 0, got {self.queries}")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Ground-truth evaluation on held-out bank segments (issue #3, item 8)."""
+
+    pairs: int = 2000  # held-out segment pairs for preference accuracy
+    epic_transitions: int = 2048  # coverage samples for EPIC
+    epic_action_samples: int = 16  # action samples per state for the canonicalisation means
+    discount: float = 0.99
+    alphas: tuple[float, ...] = ()  # extra LoRA scales (in units of alpha) evaluated without retraining
+
+    def validate(self, prefix: str) -> None:
+        _check(self.pairs >= 10, f"{prefix}pairs", f"must be >= 10, got {self.pairs}")
+        _check(self.epic_transitions >= 10, f"{prefix}epic_transitions", f"must be >= 10, got {self.epic_transitions}")
+        _check(self.epic_action_samples >= 1, f"{prefix}epic_action_samples", f"must be >= 1, got {self.epic_action_samples}")
+        _check(0.0 <= self.discount <= 1.0, f"{prefix}discount", f"must be in [0, 1], got {self.discount}")
+        for a in self.alphas:
+            _check(a >= 0, f"{prefix}alphas", f"every scale must be >= 0, got {a}")
+
+
+@dataclass(frozen=True)
+class ResourcesConfig:
+    """Resources per role, used by the Ray executor; the inline executor honours ``learner_threads``."""
+
+    env_workers: int = 1
+    cpus_per_env_worker: float = 0.5
+    learner_cpus: float = 1.0
+    learner_gpus: float = 0.0
+    oracle_cpus: float = 0.1
+    coordinator_cpus: float = 0.1
+    learner_threads: int = 1  # torch intra-op threads; fixed so inline and Ray runs agree bitwise
+    max_restarts: int = 2  # env-worker restarts after a crash
+
+    def validate(self, prefix: str) -> None:
+        _check(self.env_workers >= 1, f"{prefix}env_workers", f"must be >= 1, got {self.env_workers}")
+        for name in ("cpus_per_env_worker", "learner_cpus", "learner_gpus", "oracle_cpus", "coordinator_cpus"):
+            v = getattr(self, name)
+            _check(v >= 0, f"{prefix}{name}", f"must be >= 0, got {v}")
+        _check(self.learner_threads >= 1, f"{prefix}learner_threads", f"must be >= 1, got {self.learner_threads}")
+        _check(self.max_restarts >= 0, f"{prefix}max_restarts", f"must be >= 0, got {self.max_restarts}")
+
+
+@dataclass(frozen=True)
+class TrialConfig:
+    """One offline trial of `flora adapt`: bank x ψ0 x (adapter, scheme) x budget x seed."""
+
+    method: str = "flora"  # a short name from METHODS, or "custom" with adapter.kind and scheme.kind set
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    bank: BankConfig = field(default_factory=BankConfig)
+    psi0: Psi0Config = field(default_factory=Psi0Config)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    adapter: AdapterConfig = field(default_factory=AdapterConfig)
+    scheme: SchemeConfig = field(default_factory=SchemeConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    oracle: OracleConfig = field(default_factory=OracleConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    resources: ResourcesConfig = field(default_factory=ResourcesConfig)
+
+    def __post_init__(self) -> None:
+        if self.method != "custom" and self.method not in METHODS:
+            raise ConfigError("method", f"unknown method {self.method!r}; choose from {list(METHODS) + ['custom']}")
+        if self.method == "custom":
+            _check(bool(self.adapter.kind), "adapter.kind", "must be set when method is 'custom'")
+            _check(bool(self.scheme.kind), "scheme.kind", "must be set when method is 'custom'")
+        self.env.validate("env.")
+        self.bank.validate("bank.")
+        self.psi0.validate("psi0.")
+        self.reward.validate("reward.")
+        self.adapter.validate("adapter.", width=self.reward.hidden)
+        self.scheme.validate("scheme.")
+        self.query.validate("query.")
+        self.oracle.validate("oracle.")
+        self.eval.validate("eval.")
+        self.resources.validate("resources.")
+
+    @property
+    def adapter_kind(self) -> str:
+        """The resolved adapter: an explicit ``adapter.kind`` wins over the method's."""
+        return self.adapter.kind or METHODS[self.method][0]
+
+    @property
+    def scheme_kind(self) -> str:
+        return self.scheme.kind or METHODS[self.method][1]
+
+    @property
+    def method_name(self) -> str:
+        """Short name of the resolved (adapter, scheme) pair, or 'adapter/scheme' for other pairs."""
+        pair = (self.adapter_kind, self.scheme_kind)
+        for name, p in METHODS.items():
+            if p == pair:
+                return name
+        return f"{pair[0]}/{pair[1]}"
+
+    @property
+    def style_name(self) -> str:
+        from flora.envs import registry
+
+        return self.env.style or registry.spec(self.env.name).default_style
+
+
+# ---------------------------------------------------------------------------------------------
+# Dict <-> dataclass, with dotted-path errors.
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Nested plain dict (tuples become lists) - the YAML form."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        v = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(v):
+            out[f.name] = to_dict(v)
+        elif isinstance(v, tuple):
+            out[f.name] = list(v)
+        else:
+            out[f.name] = v
+    return out
+
+
+def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"adapter": {"rank": 8}} -> {"adapter.rank": 8}."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _coerce(value: Any, tp: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(key, f"expected a boolean, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise ConfigError(key, f"expected an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                pass
+        raise ConfigError(key, f"expected an integer, got {value!r}")
+    if tp is float:
+        if isinstance(value, bool):
+            raise ConfigError(key, f"expected a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ConfigError(key, f"expected a number, got {value!r}")
+    if tp is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise ConfigError(key, f"expected a string, got {value!r}")
+    if origin is tuple:
+        (inner, _ellipsis) = typing.get_args(tp)
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(key, f"expected a list, got {value!r}")
+        return tuple(_coerce(v, inner, key) for v in value)
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(key, "union-typed fields are not supported")
+    return value
+
+
+def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from a nested dict; unknown keys and bad types name their dotted path."""
+    data = dict(data or {})
+    hints = typing.get_type_hints(cls)
+    kwargs: dict[str, Any] = {}
+    names = {f.name for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in names:
+            raise ConfigError(f"{prefix}{k}", f"unknown key; valid keys here are {sorted(names)}")
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        tp = hints[f.name]
+        v = data[f.name]
+        if dataclasses.is_dataclass(tp):
+            if not isinstance(v, Mapping):
+                raise ConfigError(f"{prefix}{f.name}", f"expected a mapping, got {v!r}")
+            kwargs[f.name] = from_dict(tp, v, f"{prefix}{f.name}.")
+        else:
+            kwargs[f.name] = _coerce(v, tp, f"{prefix}{f.name}")
+    if prefix:
+        return cls(**kwargs)  # sub-configs are validated by the top-level __post_init__ with their prefix
+    return cls(**kwargs)
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
+    """Set dotted keys in a nested dict copy: {"adapter.rank": 8} -> data["adapter"]["rank"] = 8."""
+    out = _deep_copy(data)
+    for dotted, value in overrides.items():
+        parts = dotted.split(".")
+        node = out
+        for p in parts[:-1]:
+            nxt = node.setdefault(p, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(dotted, f"{p!r} is not a section")
+            node = nxt
+        node[parts[-1]] = value
+    return out
+
+
+def _deep_copy(d: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: _deep_copy(v) if isinstance(v, Mapping) else v for k, v in d.items()}
+
+
+def trial_config(data: Mapping[str, Any] | None = None, **overrides: Any) -> TrialConfig:
+    """Validated TrialConfig from a nested dict plus dotted overrides (``**{"adapter.rank": 8}``)."""
+    return from_dict(TrialConfig, apply_overrides(data or {}, overrides))

@@ -1,0 +1,66 @@
+"""Task table: names, aliases, sizes and style names. Importing this module loads no simulator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static facts about a task (algorithms.md §8).
+
+    Attributes:
+      name: canonical name (``walker-walk``); suite: ``dm_control`` or ``metaworld``.
+      obs_dim, act_dim: observation and action sizes; actions always lie in [-1, 1].
+      episode_len: steps per episode (1000 DMC, no action repeat; 500 Meta-World).
+      styles: the style reward names this task reports in ``info["styles"]``; default_style: the paper's.
+      aliases: other accepted names (``walker``).
+    """
+
+    name: str
+    suite: str
+    obs_dim: int
+    act_dim: int
+    episode_len: int
+    styles: tuple[str, ...]
+    default_style: str
+    aliases: tuple[str, ...] = ()
+
+
+_MW_STYLES = ("metaworld/hand_x",)
+
+TASKS: tuple[TaskSpec, ...] = (
+    TaskSpec("walker-walk", "dm_control", 24, 6, 1000, ("walker/height", "walker/upright"), "walker/height", ("walker",)),
+    TaskSpec("cheetah-run", "dm_control", 17, 6, 1000, ("cheetah/head_height", "cheetah/rootz"), "cheetah/head_height", ("cheetah",)),
+    TaskSpec("quadruped-walk", "dm_control", 78, 12, 1000, ("quadruped/torso_height",), "quadruped/torso_height", ("quadruped",)),
+    TaskSpec("button-press", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-v3",)),
+    TaskSpec("button-press-wall", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-wall-v3",)),
+    TaskSpec("drawer-close", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("drawer-close-v3",)),
+)
+
+_BY_NAME = {t.name: t for t in TASKS} | {a: t for t in TASKS for a in t.aliases}
+
+
+def names() -> list[str]:
+    return [t.name for t in TASKS]
+
+
+def spec(name: str) -> TaskSpec:
+    """The task called ``name`` (canonical or alias). Raises KeyError with the valid names."""
+    try:
+        return _BY_NAME[name]
+    except KeyError:
+        raise KeyError(f"unknown env {name!r}; choose from {names()} (aliases: "
+                       f"{sorted(a for t in TASKS for a in t.aliases)})") from None
+
+
+def make(name: str, seed: int):
+    """Build task ``name`` with physics seeded by ``seed``. Returns a :class:`flora.envs.base.FloraEnv`."""
+    s = spec(name)
+    if s.suite == "dm_control":
+        from flora.envs.dmc import DMCEnv
+
+        return DMCEnv(s, seed)
+    from flora.envs.metaworld import MetaWorldEnv
+
+    return MetaWorldEnv(s, seed)
