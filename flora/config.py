@@ -81,6 +81,9 @@ class RewardConfig:
     epochs: int = 50  # passes over the labelled set per feedback round
     early_stop_acc: float = 0.97  # stop a round once mean training accuracy > this; 0 disables (reference: 0.97)
     label_margin: float = 0.0  # soft labels: target = onehot * (1 - 2m) + m
+    # Train under bfloat16 autocast: 2.3-3x faster steps on CPUs with AMX, gradient cosine 0.998 vs fp32
+    # (bench/reward.py (c)). Evaluation always runs in fp32.
+    bf16: bool = True
 
     def validate(self, prefix: str) -> None:
         _check(self.ensemble >= 1, f"{prefix}ensemble", f"must be >= 1, got {self.ensemble}")
@@ -187,7 +190,7 @@ class Psi0Config:
 class EvalConfig:
     """Ground-truth evaluation on held-out bank segments (issue #3, item 8)."""
 
-    pairs: int = 2000  # held-out segment pairs for preference accuracy
+    pairs: int = 1000  # held-out segment pairs for preference accuracy (s.e. of an accuracy <= 1.6 points)
     epic_transitions: int = 2048  # coverage samples for EPIC
     epic_action_samples: int = 16  # action samples per state for the canonicalisation means
     discount: float = 0.99
@@ -247,6 +250,9 @@ class TrialConfig:
         if self.method == "custom":
             _check(bool(self.adapter.kind), "adapter.kind", "must be set when method is 'custom'")
             _check(bool(self.scheme.kind), "scheme.kind", "must be set when method is 'custom'")
+        if self.eval.alphas and self.adapter_kind != "lora":
+            raise ConfigError("eval.alphas", f"the alpha dial scales a LoRA adapter; method {self.method!r} "
+                                             f"uses the {self.adapter_kind!r} adapter")
         self.env.validate("env.")
         self.bank.validate("bank.")
         self.psi0.validate("psi0.")

@@ -1,0 +1,1 @@
+"""Reports and figures built from MLflow and Optuna stores (issue #7)."""

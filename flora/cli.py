@@ -1,0 +1,229 @@
+"""The `flora` command line. Heavy imports happen inside handlers so `flora --help` stays instant.
+
+Exit codes: 0 success, 1 a trial or job failed, 2 bad input (unknown key, bad value, bad file) -
+with a one-line message naming the offending key, value or file and nothing half-written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any, Sequence
+
+from flora.errors import ConfigError, FloraError
+
+
+def _write_json_atomic(path: Path, data: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    with os.fdopen(fd, "w") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True, default=float)
+        fh.write("\n")
+    os.replace(tmp, path)
+
+
+def _parse_sets(items: Sequence[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(item, "--set takes key=value")
+        k, v = item.split("=", 1)
+        import yaml
+
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+# ------------------------------------------------------------------------------------ env / bank
+def cmd_env_list(args: argparse.Namespace) -> int:
+    from flora.envs.listing import format_env_list
+
+    print(format_env_list())
+    return 0
+
+
+def cmd_bank_collect(args: argparse.Namespace) -> int:
+    from flora.preferences.bank import cli_collect
+
+    return cli_collect(args.env, args.steps, args.policy, args.seed, args.out)
+
+
+# ------------------------------------------------------------------------------------ reward
+def cmd_reward_score(args: argparse.Namespace) -> int:
+    from flora.rewards.checkpoint import cli_score
+
+    return cli_score(args.psi0, args.input, args.out)
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    from flora.config import trial_config
+    from flora.preferences.bank import SegmentBank
+    from flora.trial import TrialCoordinator
+
+    bank = SegmentBank.load(args.bank)
+    env = bank.meta.get("env", "")
+    cfg = trial_config({"env": {"name": env}, "bank": {"path": str(args.bank), "seed": args.seed},
+                        "psi0": {"queries": args.queries}})
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError("--out", f"{out} exists and is not empty")
+    coord = TrialCoordinator(cfg, progress=True)
+    _, train, _ = coord.load_bank()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        coord._pretrain(train, tmp)
+        if out.exists():
+            out.rmdir()
+        os.rename(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    print(f"psi0 written to {out} ({args.queries} original-reward queries, D_orig stored alongside)")
+    return 0
+
+
+# ------------------------------------------------------------------------------------ adapt
+def adapt_config(args: argparse.Namespace):
+    """Resolve a TrialConfig from --config YAML, the named flags and --set overrides (later wins)."""
+    from flora.config import trial_config
+
+    data: dict[str, Any] = {}
+    if args.config:
+        import yaml
+
+        try:
+            data = yaml.safe_load(Path(args.config).read_text()) or {}
+        except FileNotFoundError:
+            raise ConfigError("--config", f"{args.config} does not exist") from None
+        if not isinstance(data, dict):
+            raise ConfigError("--config", f"{args.config} must hold a mapping")
+    flags = {"env.name": args.env, "method": args.method, "adapter.rank": args.rank, "adapter.alpha": args.alpha,
+             "query.budget": args.budget, "seed": args.seed, "bank.path": args.bank, "psi0.path": args.psi0,
+             "eval.alphas": args.eval_alphas, "env.style": args.style, "adapter.kind": args.adapter,
+             "scheme.kind": args.scheme}
+    overrides = {k: v for k, v in flags.items() if v is not None}
+    if (args.adapter or args.scheme) and args.method is None:
+        overrides["method"] = "custom"
+    overrides.update(_parse_sets(args.set))
+    return trial_config(data, **overrides)
+
+
+def cmd_adapt(args: argparse.Namespace) -> int:
+    cfg = adapt_config(args)  # validated before anything is built or cached
+    from flora.config import to_dict
+
+    if args.executor == "ray":
+        from orchestration.cluster import run_trial
+
+        result = run_trial(to_dict(cfg), executor="ray")
+    else:
+        from flora.trial import run_offline_trial
+
+        result = run_offline_trial(cfg, progress=True)
+    m = result["metrics"]
+    before = result["psi0"]["metrics"]
+    print(f"{result['method']} on {cfg.env.name} ({result['style']}), budget {cfg.query.budget}, seed {cfg.seed}: "
+          f"{result['trainable_params']} trainable params/member, {result['labels_used']} labels, {result['wall_s']:.1f} s")
+    for k in ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target"):
+        print(f"  {k:18s} psi0 {before[k]:.3f} -> adapted {m[k]:.3f}")
+    print(f"  retention          {m['retention']:.3f}")
+    for row in result["alpha_dial"]:
+        print(f"  scale x{row['scale']:<5g} pref_acc/original {row['pref_acc/original']:.3f}  "
+              f"pref_acc/target {row['pref_acc/target']:.3f}")
+    if args.json:
+        _write_json_atomic(Path(args.json), result)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The README's main job: the quickstart sweep on a local Ray with sqlite stores."""
+    import sweeps
+
+    spec = Path(sweeps.__file__).resolve().parent / "quickstart.yaml"
+    return main(["sweep", "run", str(spec)] + (["--smoke"] if args.smoke else []))
+
+
+# ------------------------------------------------------------------------------------ parser
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="flora", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    env = sub.add_parser("env", help="tasks").add_subparsers(dest="env_command", required=True)
+    env.add_parser("list", help="print every task with its sizes and style names").set_defaults(func=cmd_env_list)
+
+    bank = sub.add_parser("bank", help="segment banks").add_subparsers(dest="bank_command", required=True)
+    bc = bank.add_parser("collect", help="roll out behaviour policies into a segment bank file")
+    bc.add_argument("--env", required=True)
+    bc.add_argument("--steps", type=int, required=True)
+    bc.add_argument("--policy", default="noisy", choices=["random", "noisy"])
+    bc.add_argument("--seed", type=int, default=0)
+    bc.add_argument("--out", required=True)
+    bc.set_defaults(func=cmd_bank_collect)
+
+    pt = sub.add_parser("pretrain", help="pretrain ψ0 on original-reward preferences from a bank")
+    pt.add_argument("--bank", required=True)
+    pt.add_argument("--queries", type=int, default=500)
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--out", required=True)
+    pt.set_defaults(func=cmd_pretrain)
+
+    rw = sub.add_parser("reward", help="reward models").add_subparsers(dest="reward_command", required=True)
+    rs = rw.add_parser("score", help="ensemble-mean reward of each row (obs||action) of an .npy file")
+    rs.add_argument("--psi0", required=True)
+    rs.add_argument("--input", required=True)
+    rs.add_argument("--out", required=True)
+    rs.set_defaults(func=cmd_reward_score)
+
+    ad = sub.add_parser("adapt", help="one offline adaptation trial (bank and ψ0 are built on first use and cached)")
+    ad.add_argument("--config", help="a YAML TrialConfig; flags and --set override it")
+    ad.add_argument("--env")
+    ad.add_argument("--style")
+    ad.add_argument("--method")
+    ad.add_argument("--adapter", help="explicit adapter (lora|full); with --scheme, any pair")
+    ad.add_argument("--scheme", help="explicit scheme (supervised|surf|cotrain)")
+    ad.add_argument("--rank", type=int)
+    ad.add_argument("--alpha", type=float)
+    ad.add_argument("--budget", type=int)
+    ad.add_argument("--seed", type=int)
+    ad.add_argument("--bank")
+    ad.add_argument("--psi0")
+    ad.add_argument("--eval-alphas", dest="eval_alphas", help="comma-separated LoRA scale multipliers, e.g. 0,0.5,1,2")
+    ad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any TrialConfig field by dotted path")
+    ad.add_argument("--executor", choices=["inline", "ray"], default="inline")
+    ad.add_argument("--json", help="write the full result here")
+    ad.set_defaults(func=cmd_adapt)
+
+    demo = sub.add_parser("demo", help="the quickstart sweep (README's main job)")
+    demo.add_argument("--smoke", action="store_true", help="2 tiny trials")
+    demo.set_defaults(func=cmd_demo)
+
+    try:
+        from sweeps.cli import add_sweep_parser
+    except ImportError:
+        add_sweep_parser = None
+    if add_sweep_parser is not None:
+        add_sweep_parser(sub)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except FloraError as exc:
+        print(f"flora: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("flora: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

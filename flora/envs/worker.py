@@ -1,0 +1,117 @@
+"""EnvWorker: one task plus a behaviour policy, rolled out into frozen trajectories (issue #2, item 4).
+
+A plain class: ``orchestration/actors.py`` wraps it with ``ray.remote`` (style rule 1, as RLlib's
+EnvRunnerGroup does); it never imports ray. Its messages are :class:`flora.types.Trajectory`
+objects of numpy arrays, so they pickle cleanly (style rule 8).
+
+Seeding (style rule 7, :mod:`flora.seeding`): the worker's physics seed is
+``child_seed(seed, "env", worker_index)``; each ``collect`` call reseeds the physics from
+``(physics seed, "collect", collect seed)`` and the policy from ``(collect seed, "policy", worker_index)``.
+So a call's result depends only on the constructor and call arguments, never on earlier calls;
+a restarted remote worker replays exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from flora.envs import registry
+from flora.seeding import child_seed, make_rng
+from flora.types import Trajectory
+
+
+class EnvWorker:
+    """Owns one env; ``collect`` rolls out a behaviour policy in it.
+
+    Args:
+      env_name: a task name or alias from ``flora env list``.
+      seed: the run's base seed; worker_index: this worker's position in its pool (0 = local).
+    """
+
+    def __init__(self, env_name: str, seed: int, worker_index: int = 0):
+        self.task = registry.spec(env_name)
+        self.seed = int(seed)
+        self.worker_index = int(worker_index)
+        self.env_seed = child_seed(self.seed, "env", self.worker_index)
+        self.env = registry.make(self.task.name, self.env_seed)
+
+    def collect(self, steps: int, policy: str, seed: int,
+                progress: Callable[[int], None] | None = None) -> list[Trajectory]:
+        """Roll out ``steps`` env steps as consecutive episodes of behaviour policy ``policy``.
+
+        Episodes run whole (``task.episode_len`` steps each) except the last, which is cut at
+        ``steps`` when ``steps`` is not a multiple of the episode length: its final transition
+        is then not a time-limit step, only the end of the data.
+
+        Args:
+          steps: total env steps (>= 0); policy: a kind of :func:`flora.preferences.policies.make_policy`.
+          seed: this call's seed (physics reseeded from it and the worker seed; policy from it and
+            the worker index). progress: optional callback receiving the steps done per episode
+            (local callers only; a Ray proxy is called without it).
+
+        Returns:
+          Trajectories in rollout order, each with obs/next_obs ``(T, D_o)`` float32, act
+          ``(T, D_a)`` float32, original ``(T,)`` float32, styles name -> ``(T,)`` float32 for every
+          style of the task, success ``(T,)`` bool. Arrays are read-only.
+        """
+        from flora.preferences.policies import make_policy  # preferences imports envs, not the reverse
+
+        steps = int(steps)
+        if steps < 0:
+            raise ValueError(f"steps must be >= 0, got {steps}")
+        task, env = self.task, self.env
+        pi = make_policy(policy, task.act_dim, make_rng(int(seed), "policy", self.worker_index))
+        trajs: list[Trajectory] = []
+        first = True
+        while steps > 0:
+            T = min(steps, task.episode_len)
+            obs, _ = env.reset(seed=child_seed(self.env_seed, "collect", int(seed)) if first else None)
+            first = False
+            pi.reset()
+            traj = self._episode(obs, pi, T)
+            trajs.append(traj)
+            steps -= len(traj)
+            if progress is not None:
+                progress(len(traj))
+        return trajs
+
+    def _episode(self, obs: np.ndarray, pi, T: int) -> Trajectory:
+        task, env = self.task, self.env
+        obs_buf = np.empty((T + 1, task.obs_dim), np.float32)  # obs_buf[t + 1] = next_obs[t]
+        act = np.empty((T, task.act_dim), np.float32)
+        original = np.empty(T, np.float32)
+        success = np.zeros(T, bool)
+        style_buf = np.empty((len(task.styles), T), np.float32)
+        names = task.styles
+        obs_buf[0] = obs
+        n = T
+        for t in range(T):
+            a = pi.act(obs)
+            obs, reward, terminated, _truncated, info = env.step(a)
+            act[t] = a
+            obs_buf[t + 1] = obs
+            original[t] = reward
+            success[t] = info["success"]
+            styles = info["styles"]
+            for i, name in enumerate(names):
+                style_buf[i, t] = styles[name]
+            if terminated:  # no task here terminates; kept so a new one cannot corrupt the bank
+                n = t + 1
+                break
+        arrays = dict(obs=obs_buf[:n], next_obs=obs_buf[1:n + 1], act=act[:n], original=original[:n], success=success[:n])
+        style_arrays = {name: style_buf[i, :n] for i, name in enumerate(names)}
+        for v in list(arrays.values()) + list(style_arrays.values()):
+            v.flags.writeable = False
+        return Trajectory(styles=style_arrays, **arrays)
+
+    def info(self) -> dict:
+        """Task facts: name, suite, obs/act sizes, episode length, styles, default style, seeds."""
+        t = self.task
+        return {"env": t.name, "suite": t.suite, "obs_dim": t.obs_dim, "act_dim": t.act_dim,
+                "episode_len": t.episode_len, "styles": list(t.styles), "default_style": t.default_style,
+                "seed": self.seed, "worker_index": self.worker_index, "env_seed": self.env_seed}
+
+    def close(self) -> None:
+        self.env.close()

@@ -1,0 +1,6 @@
+"""Reward learning: the ψ0 ensemble, its checkpoints, adapters (what trains), schemes (how labels are used)
+and the :class:`RewardLearner` that composes them (algorithms.md §1, §5, §6.1).
+
+Import submodules directly (``from flora.rewards.learner import RewardLearner``); this package file stays
+empty of imports so that ``import flora.rewards.nets`` does not pull in the rest.
+"""

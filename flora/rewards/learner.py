@@ -1,0 +1,194 @@
+"""``RewardLearner``: the one role that owns reward tensors (style rules 3, 8).
+
+It composes a ψ0 ensemble, an :class:`~flora.rewards.adapters.Adapter` (what trains) and a
+:class:`~flora.rewards.schemes.TrainingScheme` (how labels are used), and keeps the labelled buffer, the
+unlabelled pool (SURF), ONE Adam over the adapter's parameters (it persists across rounds, as in the reference,
+algorithms.md §1) and its own seeded generators. Everything in and out is numpy; tensors never leave.
+
+Merge state is explicit: :meth:`reward` / :meth:`member_probs` merge the adapter (fast inference, algorithms.md
+§9.18) and leave it merged while no training happens; :meth:`update`, :meth:`set_state` and :meth:`set_scale`
+unmerge first. LoRA's unmerge restores the ψ0 weight bitwise, so this never drifts ψ0.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from flora.config import AdapterConfig, RewardConfig, SchemeConfig, TrialConfig
+from flora.rewards.adapters import Adapter, make_adapter
+from flora.rewards.bradley_terry import pair_logits
+from flora.rewards.nets import RewardEnsemble
+from flora.rewards.schemes import FitContext, TrainingScheme, make_scheme
+from flora.rewards.schemes.base import pairs_per_chunk
+from flora.types import PairBatch, Preferences
+
+
+class RewardLearner:
+    """Owns ψ = ψ0 + adapter, its optimiser and the preference data of one trial.
+
+    Args:
+      ensemble: ψ0; the adapter is attached to it *in place* (see :func:`build_learner` for a copying factory).
+      adapter: an unattached adapter. scheme: a training scheme. cfg: optimiser and schedule.
+      seed: seeds the learner's ``numpy.random.Generator`` (permutations, SURF crops) and ``torch_generator``.
+      threads: ``torch.set_num_threads(threads)`` (process-wide): a fixed count makes runs bitwise
+        reproducible across processes (inline vs Ray executors).
+      bf16: train under bfloat16 autocast (see bench/reward.py (c) for the speed/accuracy trade).
+      max_unlabelled: the unlabelled pool keeps the newest this many pairs (SURF's ring buffer).
+    """
+
+    def __init__(self, ensemble: RewardEnsemble, adapter: Adapter, scheme: TrainingScheme, cfg: RewardConfig,
+                 seed: int, threads: int = 1, *, bf16: bool = False, max_unlabelled: int = 100_000):
+        torch.set_num_threads(int(threads))
+        self.ensemble, self.adapter, self.scheme, self.cfg = ensemble, adapter, scheme, cfg
+        self.bf16, self.max_unlabelled = bool(bf16), int(max_unlabelled)
+        adapter.attach(ensemble)
+        self._params = adapter.trainable_parameters()
+        self.optimizer = torch.optim.Adam(self._params, lr=cfg.lr)
+        self.rng = np.random.default_rng(seed)
+        self.torch_generator = torch.Generator().manual_seed(int(seed))  # for schemes needing torch draws; none now
+        self.labelled: Preferences | None = None
+        self.unlabelled: PairBatch | None = None
+        self.rounds = 0
+        self._merged = False
+
+    # ------------------------------------------------------------------ merge state (explicit)
+
+    def _merge(self) -> None:
+        if not self._merged:
+            self.adapter.merge()
+            self._merged = True
+
+    def _unmerge(self) -> None:
+        if self._merged:
+            self.adapter.unmerge()
+            self._merged = False
+
+    # ------------------------------------------------------------------ training
+
+    def update(self, new: Preferences | None, unlabelled: PairBatch | None = None) -> dict[str, float]:
+        """Append ``new`` labels (and ``unlabelled`` pairs to the pool), then run one round of the scheme.
+
+        Returns the scheme's metrics plus ``reward/labels`` (buffer size) and ``reward/new_labels``. With an
+        empty buffer (e.g. every query skipped) no step is taken and ``reward/steps`` is 0 (algorithms.md §9.7).
+        """
+        self._unmerge()
+        if new is not None and len(new):
+            self.labelled = new if self.labelled is None else _concat_prefs(self.labelled, new)
+        if unlabelled is not None and len(unlabelled):
+            pool = unlabelled if self.unlabelled is None else _concat_pairs(self.unlabelled, unlabelled)
+            if len(pool) > self.max_unlabelled:
+                pool = pool.take(np.arange(len(pool) - self.max_unlabelled, len(pool)))
+            self.unlabelled = pool
+        metrics = {"reward/labels": float(len(self.labelled) if self.labelled is not None else 0),
+                   "reward/new_labels": float(len(new) if new is not None else 0)}
+        if self.labelled is None:
+            return {**metrics, "reward/steps": 0.0}
+        ctx = FitContext(self.ensemble, self.optimizer, self._params, self.cfg, self.bf16)
+        self.ensemble.train()
+        metrics.update(self.scheme.fit(ctx, self.labelled, self.unlabelled, self.rng))
+        self.rounds += 1
+        return metrics
+
+    # ------------------------------------------------------------------ inference (numpy in, numpy out)
+
+    def reward(self, inputs: np.ndarray, *, bf16: bool = False) -> np.ndarray:
+        """Ensemble-mean reward r̂(s, a): inputs (N, D) obs ‖ action -> (N,) float32 (merged weights)."""
+        self._merge()
+        return self.ensemble.predict(inputs, bf16=bf16)
+
+    def member_probs(self, pairs: PairBatch, *, chunk: int | None = None) -> np.ndarray:
+        """P_m(second preferred) per member, (M, B) float32, for query selectors (disagreement, entropy).
+
+        ``chunk`` pairs per pass; default: as many as fit a cache-sized pass (``pairs_per_chunk``).
+        """
+        self._merge()
+        first, second = pairs.first.inputs(), pairs.second.inputs()
+        chunk = chunk or pairs_per_chunk(pairs.first.length)
+        out = np.empty((self.ensemble.num_members, len(pairs)), dtype=np.float32)
+        with torch.inference_mode():
+            for s in range(0, len(pairs), chunk):
+                logits = pair_logits(self.ensemble, torch.from_numpy(first[s:s + chunk]),
+                                     torch.from_numpy(second[s:s + chunk]))
+                out[:, s:s + chunk] = torch.softmax(logits, dim=-1)[..., 1].numpy()
+        return out
+
+    # ------------------------------------------------------------------ state
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Adapter-only weights (LoRA: A/B; full: every weight) as numpy copies."""
+        return self.adapter.adapter_state()
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:
+        self._unmerge()
+        self.adapter.load_adapter_state(state)
+
+    def trainable_params(self) -> int:
+        """Trainable scalars per member (LoRA r=16 on walker: 20,960)."""
+        return self.adapter.num_trainable(per_member=True)
+
+    def set_scale(self, multiplier: float) -> None:
+        """The alpha dial: scale the adapter's delta (0 = ψ0). Raises for adapters without a scale."""
+        self._unmerge()
+        self.adapter.set_scale(multiplier)
+
+
+def _concat_prefs(a: Preferences, b: Preferences) -> Preferences:
+    if a.pairs.first.length != b.pairs.first.length:
+        raise ValueError(f"new labels have segments of {b.pairs.first.length} steps, the buffer {a.pairs.first.length}")
+    return Preferences.concat([a, b])
+
+
+def _concat_pairs(a: PairBatch, b: PairBatch) -> PairBatch:
+    if a.first.length != b.first.length:
+        raise ValueError(f"new unlabelled pairs have {b.first.length} steps, the pool {a.first.length}")
+    return PairBatch.concat([a, b])
+
+
+def build_learner(psi0: RewardEnsemble, adapter_cfg: AdapterConfig, scheme_cfg: SchemeConfig,
+                  reward_cfg: RewardConfig, *, d_orig: Preferences | None = None, seed: int = 0, threads: int = 1,
+                  adapter_kind: str | None = None, scheme_kind: str | None = None, bf16: bool | None = None,
+                  copy_psi0: bool = True) -> RewardLearner:
+    """A learner on a copy of ``psi0`` (the caller's ψ0 stays un-adapted unless ``copy_psi0=False``).
+
+    ``adapter_kind`` / ``scheme_kind`` override the configs' kinds (one of each must be resolved, e.g.
+    ``TrialConfig.adapter_kind``). The adapter's A init uses ``seed`` too. ``bf16`` None = the reward config's
+    ``bf16`` field if it has one (RewardConfig does not define it yet), else False.
+    """
+    if bf16 is None:
+        bf16 = bool(getattr(reward_cfg, "bf16", False))
+    ensemble = copy.deepcopy(psi0) if copy_psi0 else psi0
+    adapter = make_adapter(adapter_cfg, seed=seed, kind=adapter_kind)
+    scheme = make_scheme(scheme_kind or scheme_cfg.kind, scheme_cfg, d_orig=d_orig)
+    return RewardLearner(ensemble, adapter, scheme, reward_cfg, seed=seed, threads=threads, bf16=bf16)
+
+
+def learner_from_trial(cfg: TrialConfig, psi0: RewardEnsemble, d_orig: Preferences | None = None) -> RewardLearner:
+    """:func:`build_learner` with the trial's resolved kinds, seed and ``resources.learner_threads``."""
+    return build_learner(psi0, cfg.adapter, cfg.scheme, cfg.reward, d_orig=d_orig, seed=cfg.seed,
+                         threads=cfg.resources.learner_threads, adapter_kind=cfg.adapter_kind,
+                         scheme_kind=cfg.scheme_kind)
+
+
+def build_learner_from_spec(spec: Any) -> RewardLearner:
+    """The learner described by a ``flora.roles.LearnerSpec`` (read by attribute, so this module does not
+    import the roles layer): ``psi0_dir`` "" = a fresh ensemble of ``in_dim`` inputs sized by ``spec.reward``
+    and seeded by ``spec.seed`` (ψ0 pretraining); otherwise ψ0 from that directory (flora checkpoint or the
+    authors' folder). ``d_orig_path`` "" = no D_orig (only co-training needs one).
+    """
+    from flora.rewards.checkpoint import load_preferences, load_psi0
+    from flora.errors import DataError
+
+    r = spec.reward
+    if spec.psi0_dir:
+        psi0 = load_psi0(spec.psi0_dir)
+        if psi0.in_dim != spec.in_dim:
+            raise DataError(f"{spec.psi0_dir}: ψ0 takes {psi0.in_dim} inputs, the env gives {spec.in_dim}")
+    else:
+        psi0 = RewardEnsemble(spec.in_dim, members=r.ensemble, hidden=r.hidden, layers=r.layers, seed=spec.seed)
+    d_orig = load_preferences(spec.d_orig_path) if spec.d_orig_path else None
+    return build_learner(psi0, spec.adapter, spec.scheme, r, d_orig=d_orig, seed=spec.seed, threads=spec.threads,
+                         adapter_kind=spec.adapter_kind, scheme_kind=spec.scheme_kind, copy_psi0=False)

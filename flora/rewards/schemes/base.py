@@ -1,0 +1,128 @@
+"""The ``TrainingScheme`` role: how one feedback round's labels train the ensemble (style rules 2-3).
+
+A scheme gets a :class:`FitContext` from the :class:`~flora.rewards.learner.RewardLearner` (the ensemble with
+its adapter attached, the learner's persistent Adam, the reward config) plus the labelled buffer, the optional
+unlabelled pool and the learner's ``numpy.random.Generator``. All randomness (permutations, crops) comes from
+that generator, so a round is bitwise reproducible given the seed and thread count (style rule 7).
+
+Shared helpers here: numpy -> tensor conversion, per-member permutations (members train on their own shuffles
+of the same data, algorithms.md §1), an exhaust-then-reshuffle batch stream, and the one Adam step.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import nn
+
+from flora.config import RewardConfig
+from flora.types import PairBatch, Preferences
+
+
+@dataclass
+class FitContext:
+    """What a scheme may touch. Built by the learner; never leaves it.
+
+    Attributes:
+      ensemble: the RewardEnsemble, adapter attached and *unmerged*.
+      optimizer: the learner's Adam over ``params`` (state persists across rounds, as in the reference).
+      params: the adapter's trainable parameters.
+      cfg: batch size, epochs, early stop, label margin, lr.
+      bf16: run forward/backward under bfloat16 autocast (returns and losses stay float32).
+    """
+
+    ensemble: nn.Module
+    optimizer: torch.optim.Optimizer
+    params: list[nn.Parameter]
+    cfg: RewardConfig
+    bf16: bool = False
+
+    @property
+    def members(self) -> int:
+        return len(self.ensemble.members)
+
+    def autocast(self) -> contextlib.AbstractContextManager:
+        return torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
+
+    def step(self, loss_per_member: torch.Tensor) -> None:
+        """Sum the members' losses and take one Adam step (the reference's per-minibatch update)."""
+        self.zero_grad()
+        self.backward(loss_per_member)
+        self.optimizer.step()
+
+    # For gradient accumulation over chunks of one minibatch: zero_grad(), backward() per chunk, optimizer.step().
+    def zero_grad(self) -> None:
+        self.optimizer.zero_grad(set_to_none=True)
+
+    def backward(self, loss_per_member: torch.Tensor) -> None:
+        loss_per_member.sum().backward()
+
+
+@runtime_checkable
+class TrainingScheme(Protocol):
+    """One feedback round of reward training.
+
+    ``fit`` returns scalar metrics (at least ``reward/loss``, ``reward/train_acc``, ``reward/steps``).
+    ``labelled`` is the learner's whole buffer (old and new labels); ``unlabelled`` its pool of pairs that
+    never reached the oracle (only SURF uses it; others ignore it).
+    """
+
+    name: str
+
+    def fit(self, ctx: FitContext, labelled: Preferences, unlabelled: PairBatch | None,
+            rng: np.random.Generator) -> dict[str, float]: ...
+
+
+def pair_tensors(pairs: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
+    """(first, second) reward inputs, each (B, L, D) float32 (obs ‖ action). Only obs/act are read: a
+    scheme never sees the ground-truth reward fields of a pair."""
+    return torch.from_numpy(pairs.first.inputs()), torch.from_numpy(pairs.second.inputs())
+
+
+def member_permutations(rng: np.random.Generator, n: int, members: int) -> np.ndarray:
+    """(M, n) int64: one independent permutation of range(n) per member."""
+    return np.stack([rng.permutation(n) for _ in range(members)])
+
+
+class BatchStream:
+    """Per-member minibatch indices that walk their own permutation and reshuffle once exhausted (SURF).
+
+    All members share ``n``, so every call returns an (M, b) array with the same b for all members; the last
+    batch of a pass may be short.
+    """
+
+    def __init__(self, n: int, members: int, batch: int, rng: np.random.Generator):
+        if n < 1:
+            raise ValueError("BatchStream needs at least one item")
+        self.n, self.members, self.batch, self.rng = n, members, max(1, int(batch)), rng
+        self._perm = member_permutations(rng, n, members)
+        self._pos = 0
+
+    def next(self) -> np.ndarray:
+        if self._pos >= self.n:
+            self._perm, self._pos = member_permutations(self.rng, self.n, self.members), 0
+        out = self._perm[:, self._pos:self._pos + self.batch]
+        self._pos += self.batch
+        return out
+
+
+ROWS_PER_PASS = 16_384  # per member; measured: beyond ~16k rows a pass slows down (activations leave the cache)
+
+
+def pairs_per_chunk(length: int) -> int:
+    """Pairs of ``length``-step segments per forward/backward pass (both halves count) within ROWS_PER_PASS."""
+    return max(1, ROWS_PER_PASS // (2 * length))
+
+
+def mean_accuracy(correct: torch.Tensor, valid: torch.Tensor) -> float:
+    """Pooled accuracy Σ correct / Σ valid over members (0 if only ties were seen).
+
+    In an epoch every member sees every pair once, so the valid counts are equal and this *is* the mean of the
+    members' accuracies, but computed with one division: 291/300 is exactly 0.97, while averaging three
+    per-member fractions can land on 0.9700000000000001 and pass the strict "> 0.97" early stop by rounding.
+    """
+    return float(correct.sum()) / max(int(valid.sum()), 1)

@@ -1,0 +1,243 @@
+"""The offline adaptation trial (issue #3, item 9): bank -> ψ0 -> style preferences -> adapted reward.
+
+``TrialCoordinator(cfg, roles, sink).run()`` returns the JSON-able result of one trial. It talks to
+its env workers, reward learner and oracle only through a :class:`flora.roles.RoleFactory`, so the
+same code runs in one process (InlineRoles) and on Ray (orchestration.RayRoles).
+
+What is shared across trials, and why: the bank, its train/held-out split, ψ0 and the evaluation
+sets depend on the bank and ψ0 configs only (never on ``cfg.seed``), so every method, rank, alpha
+and seed of a sweep is measured against the same pretrained reward on the same held-out segments.
+``cfg.seed`` drives everything that belongs to the trial: oracle noise, candidate sampling, the
+adapter's init and the training order.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flora import cache
+from flora.config import TrialConfig, to_dict
+from flora.envs import registry
+from flora.errors import DataError
+from flora.metrics import MetricSink, NullSink
+from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory, WorkerSpec
+from flora.seeding import make_rng
+from flora.types import Preferences
+
+
+def round_sizes(budget: int, rounds: int) -> list[int]:
+    """Split ``budget`` over ``rounds`` as evenly as possible, larger rounds first."""
+    base, extra = divmod(budget, rounds)
+    return [base + (1 if i < extra else 0) for i in range(rounds)]
+
+
+class TrialCoordinator:
+    """Runs one offline trial against injected roles. Not thread-safe; one trial per instance."""
+
+    def __init__(self, cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
+                 progress: bool = False):
+        self.cfg = cfg
+        self.roles = roles or InlineRoles()
+        self.sink = sink or NullSink()
+        self.progress = progress
+        self.spec = registry.spec(cfg.env.name)
+        self.style = cfg.style_name
+
+    # ------------------------------------------------------------------ shared inputs (cached)
+    def bank_path(self) -> Path:
+        from flora.preferences.bank import SegmentBank, collect_bank, plan_chunks  # noqa: F401
+
+        if self.cfg.bank.path:
+            return Path(self.cfg.bank.path)
+        b = self.cfg.bank
+        key = cache.key_of("bank", self.spec.name, b.steps, b.policy, b.seed)
+
+        def build(tmp: Path) -> None:
+            n = max(1, self.cfg.resources.env_workers)
+            workers = self.roles.env_workers([WorkerSpec(self.spec.name, b.seed, i) for i in range(n)])
+            try:
+                bank = collect_bank(self.spec.name, b.steps, b.policy, b.seed, workers=workers, progress=self.progress)
+            finally:
+                for w in workers:
+                    self.roles.release(w)
+            bank.save(tmp)
+
+        return cache.cached_file("banks", key, ".npz", build)
+
+    def load_bank(self):
+        from flora.preferences.bank import SegmentBank
+
+        bank = SegmentBank.load(self.bank_path(), env=self.spec.name)
+        train, held = bank.split(self.cfg.bank.holdout, make_rng(self.cfg.bank.seed, "split"))
+        return bank, train, held
+
+    def psi0_dir(self, bank, train) -> Path:
+        if self.cfg.psi0.path:
+            p = Path(self.cfg.psi0.path)
+            if not p.exists():
+                raise DataError(f"psi0.path: {p} does not exist")
+            return p
+        c = self.cfg
+        key = cache.key_of("psi0", bank.content_hash(), c.bank.holdout, c.psi0.queries, to_dict(c.reward),
+                           to_dict(c.oracle), c.query.segment)
+        return cache.cached_dir("psi0", key, lambda tmp: self._pretrain(train, tmp))
+
+    def _pretrain(self, train, out: Path) -> None:
+        """ψ0 = the ensemble trained from scratch on ``psi0.queries`` original-reward labels (D_orig)."""
+        from flora.rewards.checkpoint import save_ensemble_state, save_preferences
+
+        c = self.cfg
+        rng = make_rng(c.bank.seed, "psi0")
+        learner = self.roles.learner(LearnerSpec("", self.in_dim, "full", "supervised", c.reward, c.adapter, c.scheme,
+                                                 c.query.segment, seed=c.bank.seed, threads=c.resources.learner_threads))
+        oracle = self.roles.oracle(OracleSpec(c.oracle, c.psi0.queries, c.bank.seed, style_weight=0.0))
+        oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
+        prefs: list[Preferences] = []
+        for n in round_sizes(c.psi0.queries, max(1, min(5, c.psi0.queries))):
+            pairs = train.sample_pairs(n, c.query.segment, rng, self.style)
+            p = Preferences.from_labels(pairs, oracle.label(pairs))
+            if len(p):
+                learner.update(p, None)
+                prefs.append(p)
+        state = learner.get_state()
+        save_ensemble_state(out, state, env=self.spec.name, obs_dim=self.spec.obs_dim, act_dim=self.spec.act_dim,
+                            reward_cfg=c.reward, provenance={"bank": train.meta, "queries": c.psi0.queries,
+                                                             "oracle": to_dict(c.oracle), "seed": c.bank.seed})
+        save_preferences(out / "d_orig.npz", Preferences.concat(prefs))
+        self.roles.release(learner)
+        self.roles.release(oracle)
+
+    def mean_episode_return(self, bank) -> float:
+        """Mean original return of a full episode, from the mean per-step reward (the bank's last
+        episode of a worker may be cut short, so per-episode sums would underestimate it)."""
+        return float(np.mean(bank.original)) * self.spec.episode_len
+
+    @property
+    def in_dim(self) -> int:
+        return self.spec.obs_dim + self.spec.act_dim
+
+    # ------------------------------------------------------------------ evaluation
+    def eval_data(self, held):
+        c = self.cfg
+        rng = make_rng(c.bank.seed, "eval")
+        pairs = held.sample_pairs(c.eval.pairs, c.query.segment, rng, self.style)
+        transitions = held.transitions(c.eval.epic_transitions, rng, self.style)
+        return pairs, transitions
+
+    def evaluate(self, learner, data) -> dict[str, float]:
+        from flora.rewards.evaluation import evaluate_reward
+
+        pairs, transitions = data
+        c = self.cfg
+        # The same rng seed every call: ψ0 and the adapted model see identical canonicalisation samples.
+        return evaluate_reward(learner.reward, pairs, transitions, c.env.style_weight, c.eval.epic_action_samples,
+                               c.eval.discount, make_rng(c.bank.seed, "epic"))
+
+    def psi0_metrics(self, psi0: Path, learner, data) -> dict[str, float]:
+        """ψ0's metrics on the evaluation sets. A fresh adapter is an exact no-op (B = 0), so the learner
+        scores as ψ0; the result depends only on ψ0 and the eval config, so it is cached beside ψ0."""
+        import json
+
+        c = self.cfg
+        files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in psi0.iterdir() if f.is_file())
+        key = cache.key_of("psi0-eval", str(psi0), files, to_dict(c.eval), c.query.segment, self.style, c.env.style_weight,
+                           c.bank.seed, c.bank.holdout)
+        path = cache.cache_root() / "psi0-eval" / f"{key}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        metrics = self.evaluate(learner, data)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(metrics))
+        tmp.replace(path)
+        return metrics
+
+    # ------------------------------------------------------------------ the trial
+    def run(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        c = self.cfg
+        bank, train, held = self.load_bank()
+        psi0 = self.psi0_dir(bank, train)
+        t_setup = time.perf_counter() - t0
+
+        surf = c.scheme_kind == "surf"
+        crop = c.scheme.surf_crop if surf else 0
+        stored_len = c.query.segment + 2 * crop  # SURF stores 60 steps, labels the central 50 (§6.1)
+        d_orig = psi0 / "d_orig.npz"
+        learner = self.roles.learner(LearnerSpec(
+            str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
+            seed=c.seed, threads=c.resources.learner_threads, d_orig_path=str(d_orig) if d_orig.exists() else ""))
+        oracle = self.roles.oracle(OracleSpec(c.oracle, c.query.budget, c.seed, style_weight=c.env.style_weight))
+        oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
+        data = self.eval_data(held)
+        before = self.psi0_metrics(psi0, learner, data)
+        rng = make_rng(c.seed, "queries")
+
+        from flora.preferences.selectors import candidates_for, select
+
+        history: list[dict[str, float]] = []
+        for n in round_sizes(c.query.budget, c.query.rounds):
+            k = n if c.query.selector == "uniform" else candidates_for(n, c.query.large_batch)
+            cand = train.sample_pairs(k, stored_len, rng, self.style)
+            probs = None
+            if c.query.selector != "uniform":
+                probs = learner.member_probs(cand.window(crop, crop + c.query.segment) if surf else cand)
+            chosen = cand.take(select(c.query.selector, probs, n, rng))
+            labels = oracle.label(chosen.window(crop, crop + c.query.segment) if surf else chosen)
+            new = Preferences.from_labels(chosen, labels)
+            unlabelled = train.sample_pairs(n * c.scheme.surf_unlabelled_ratio, stored_len, rng, self.style) if surf else None
+            metrics = learner.update(new, unlabelled) if len(new) else {}
+            metrics = {**metrics, "pref/labels_used": float(oracle.used)}
+            history.append(metrics)
+            self.sink.log(metrics, step=int(oracle.used))
+
+        after = self.evaluate(learner, data)
+        dial = []
+        for a in c.eval.alphas:
+            learner.set_scale(a)
+            dial.append({"scale": a, **self.evaluate(learner, data)})
+        if c.eval.alphas:
+            learner.set_scale(1.0)
+        base_acc = before["pref_acc/original"]
+        metrics = {**after, "retention": after["pref_acc/original"] / base_acc if base_acc > 0 else math.nan}
+        result = {
+            "config": to_dict(c),
+            "method": c.method_name,
+            "adapter": c.adapter_kind,
+            "scheme": c.scheme_kind,
+            "style": self.style,
+            "psi0": {"path": str(psi0), "metrics": before},
+            "metrics": metrics,
+            "alpha_dial": dial,
+            "rounds": history,
+            "trainable_params": int(learner.trainable_params()),
+            "labels_used": int(oracle.used),
+            "setup_s": t_setup,
+            "wall_s": time.perf_counter() - t0,
+        }
+        self.sink.log({f"final/{k}": float(v) for k, v in metrics.items()}, step=int(oracle.used))
+        self.roles.release(learner)
+        self.roles.release(oracle)
+        return result
+
+
+def run_offline_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
+                      progress: bool = False) -> dict[str, Any]:
+    """One offline trial; see :class:`TrialCoordinator`."""
+    return TrialCoordinator(cfg, roles, sink, progress).run()
+
+
+def final_metrics(result: dict[str, Any]) -> dict[str, float]:
+    """The scalar metrics a sweep optimises, from a trial result."""
+    out = {k: float(v) for k, v in result["metrics"].items()}
+    out["trainable_params"] = float(result["trainable_params"])
+    out["labels_used"] = float(result["labels_used"])
+    out["wall_s"] = float(result["wall_s"])
+    return out
+

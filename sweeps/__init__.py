@@ -1,0 +1,1 @@
+"""Sweep specs (YAML), their validation, and the Optuna ask-and-tell controller."""

@@ -1,0 +1,291 @@
+"""Segment banks, their collection and the behaviour policies (issue #2, items 5 and 6)."""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from flora.errors import ConfigError, DataError
+from flora.preferences.bank import SegmentBank, cli_collect, collect_bank, plan_chunks
+from flora.preferences.policies import POLICIES, NoisyPolicy, make_policy, register_policy
+from flora.types import Trajectory
+
+STYLE = "toy/style"
+
+
+def _toy_traj(episode: int, length: int) -> Trajectory:
+    """obs[:, 0] = 1000 * episode + step, so a segment's rows reveal where they came from."""
+    step = np.arange(length, dtype=np.float32)
+    obs = np.stack([1000 * episode + step, -step], axis=1).astype(np.float32)
+    return Trajectory(obs=obs, next_obs=obs + 0.5, act=np.ones((length, 1), np.float32) * episode,
+                      original=step.copy(), styles={STYLE: -step, "toy/other": step * 2},
+                      success=step >= length - 1)
+
+
+@pytest.fixture
+def toy():
+    meta = {"env": "cheetah-run", "seed": 0, "policy": "toy", "steps": 10, "created": "2026-01-01T00:00:00Z"}
+    return SegmentBank.from_trajectories([_toy_traj(0, 3), _toy_traj(1, 5), _toy_traj(2, 2)], meta)
+
+
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    """A small real bank: 1200 cheetah steps = one whole and one cut episode."""
+    return collect_bank("cheetah", 1200, "noisy", seed=3, progress=False)
+
+
+# -- structure and sampling ------------------------------------------------------------------
+
+def test_from_trajectories_layout(toy):
+    assert len(toy) == 10 and toy.n_episodes == 3
+    np.testing.assert_array_equal(toy.episode, [0, 0, 0, 1, 1, 1, 1, 1, 2, 2])
+    np.testing.assert_array_equal(toy.step, [0, 1, 2, 0, 1, 2, 3, 4, 0, 1])
+    assert toy.obs.dtype == np.float32 and toy.success.dtype == bool and toy.episode.dtype == np.int64
+    assert not toy.obs.flags.writeable
+    np.testing.assert_array_equal(toy.episode_returns(toy.original), [3, 10, 1])
+
+
+def test_segments_stay_in_one_episode_and_reach_the_last_start(toy):
+    rng = np.random.default_rng(0)
+    batch = toy.sample_segments(4000, 3, rng, STYLE)
+    assert batch.obs.shape == (4000, 3, 2) and batch.act.shape == (4000, 3, 1) and batch.style.shape == (4000, 3)
+    # rows are consecutive steps of the named episode
+    expected = 1000 * batch.episode[:, None] + batch.start[:, None] + np.arange(3)
+    np.testing.assert_array_equal(batch.obs[:, :, 0], expected)
+    np.testing.assert_array_equal(batch.style, -(batch.start[:, None] + np.arange(3)))
+    # valid starts: episode 0 -> {0}; episode 1 (T=5) -> {0, 1, 2} (2 = T - L is the last one); episode 2 is too short
+    counts = Counter(zip(batch.episode.tolist(), batch.start.tolist()))
+    assert set(counts) == {(0, 0), (1, 0), (1, 1), (1, 2)}
+    for c in counts.values():  # uniform over the 4 valid (episode, start) pairs: 1000 each, sd ~27
+        assert 850 < c < 1150
+
+
+def test_segment_of_full_episode_length_is_allowed(toy):
+    batch = toy.sample_segments(50, 5, np.random.default_rng(1), STYLE)
+    assert set(batch.episode.tolist()) == {1} and set(batch.start.tolist()) == {0}
+
+
+def test_no_long_enough_episode_or_unknown_style_is_a_data_error(toy):
+    with pytest.raises(DataError, match="no episode has 6 steps"):
+        toy.sample_segments(2, 6, np.random.default_rng(0), STYLE)
+    with pytest.raises(DataError, match="no/such"):
+        toy.sample_segments(2, 2, np.random.default_rng(0), "no/such")
+
+
+def test_pairs_and_transitions(toy):
+    rng = np.random.default_rng(2)
+    pairs = toy.sample_pairs(64, 2, rng, "toy/other")
+    assert len(pairs) == 64 and pairs.first.length == 2
+    assert not np.array_equal(pairs.first.obs, pairs.second.obs)
+    tr = toy.transitions(100, rng, STYLE)
+    assert tr.obs.shape == (100, 2) and tr.act.shape == (100, 1) and tr.style.shape == (100,)
+    np.testing.assert_array_equal(tr.next_obs, tr.obs + 0.5)
+    np.testing.assert_array_equal(tr.style, -tr.original)
+
+
+def test_sampling_is_deterministic_given_the_generator(real):
+    a = real.sample_pairs(8, 50, np.random.default_rng(5), "cheetah/head_height")
+    b = real.sample_pairs(8, 50, np.random.default_rng(5), "cheetah/head_height")
+    np.testing.assert_array_equal(a.first.obs, b.first.obs)
+    np.testing.assert_array_equal(a.second.style, b.second.style)
+
+
+def test_split_by_whole_episodes(real, toy):
+    train, held = toy.split(0.34, np.random.default_rng(0))
+    assert train.n_episodes == 2 and held.n_episodes == 1
+    assert set(np.unique(train.episode)).isdisjoint(np.unique(held.episode))
+    assert len(train) + len(held) == len(toy)
+    assert held.meta["split"]["part"] == "heldout" and train.meta["env"] == toy.meta["env"]
+    one_train, one_held = real.split(0.5, np.random.default_rng(1))
+    assert {one_train.n_episodes, one_held.n_episodes} == {1}
+    with pytest.raises(ConfigError, match="holdout"):
+        toy.split(1.0, np.random.default_rng(0))
+    with pytest.raises(DataError, match="2"):
+        held.split(0.5, np.random.default_rng(0))
+
+
+def test_non_contiguous_episodes_are_rejected(toy):
+    episode = toy.episode.copy()
+    episode[-1] = 0  # episode 0 appears again at the end
+    with pytest.raises(DataError, match="contiguous|step"):
+        SegmentBank(toy.obs, toy.next_obs, toy.act, toy.original, toy.styles, toy.success, episode, toy.step, toy.meta)
+
+
+# -- persistence -----------------------------------------------------------------------------
+
+def test_save_load_round_trip_and_hash(toy, tmp_path):
+    path = toy.save(tmp_path / "sub" / "bank.npz")
+    assert os.listdir(path.parent) == ["bank.npz"]  # no temp file left behind
+    loaded = SegmentBank.load(path, env="cheetah")
+    for f in ("obs", "next_obs", "act", "original", "success", "episode", "step"):
+        np.testing.assert_array_equal(getattr(loaded, f), getattr(toy, f))
+        assert getattr(loaded, f).dtype == getattr(toy, f).dtype
+    assert loaded.styles.keys() == toy.styles.keys() and loaded.meta == toy.meta
+    assert loaded.content_hash() == toy.content_hash()
+    later = SegmentBank(toy.obs, toy.next_obs, toy.act, toy.original, toy.styles, toy.success, toy.episode,
+                        toy.step, toy.meta | {"created": "2030-01-01"})
+    assert later.content_hash() == toy.content_hash()  # the time stamp is not content
+    changed = toy.original.copy()
+    changed[0] += 1
+    other = SegmentBank(toy.obs, toy.next_obs, toy.act, changed, toy.styles, toy.success, toy.episode, toy.step, toy.meta)
+    assert other.content_hash() != toy.content_hash()
+    toy.save(path)  # overwriting is fine
+    assert SegmentBank.load(path).content_hash() == toy.content_hash()
+
+
+def test_missing_file_is_a_data_error(tmp_path):
+    with pytest.raises(DataError, match="nope.npz"):
+        SegmentBank.load(tmp_path / "nope.npz")
+
+
+@pytest.mark.parametrize("keep", [0.5, 0.9, 20])
+def test_truncated_file_is_a_data_error_naming_it(real, tmp_path, keep):
+    path = real.save(tmp_path / "real.npz")
+    data = path.read_bytes()
+    cut = int(len(data) * keep) if keep < 1 else keep
+    path.write_bytes(data[:cut])
+    with pytest.raises(DataError, match="real.npz.*(truncated|corrupt)"):
+        SegmentBank.load(path)
+
+
+def test_wrong_env_names_both(toy, tmp_path):
+    path = toy.save(tmp_path / "b.npz")
+    with pytest.raises(DataError, match=r"b\.npz.*'cheetah-run'.*'walker-walk'"):
+        SegmentBank.load(path, env="walker")
+
+
+def test_missing_arrays_are_named(toy, tmp_path):
+    path = tmp_path / "partial.npz"
+    np.savez(path, obs=toy.obs, act=toy.act)
+    with pytest.raises(DataError, match="partial.npz.*lacks arrays.*next_obs"):
+        SegmentBank.load(path)
+
+
+# -- collection ------------------------------------------------------------------------------
+
+def test_plan_chunks():
+    assert [c for c, _ in plan_chunks(2500, 1, 1000)] == [2500]
+    assert [c for c, _ in plan_chunks(2500, 2, 1000)] == [1500, 1000]
+    assert [c for c, _ in plan_chunks(3000, 2, 1000)] == [2000, 1000]
+    assert [c for c, _ in plan_chunks(700, 3, 500)] == [500, 200, 0]
+    assert sum(c for c, _ in plan_chunks(12345, 4, 1000)) == 12345
+    seeds = [s for _, s in plan_chunks(5000, 4, 1000, seed=1)]
+    assert len(set(seeds)) == 4 and seeds == [s for _, s in plan_chunks(5000, 4, 1000, seed=1)]
+    assert seeds != [s for _, s in plan_chunks(5000, 4, 1000, seed=2)]
+
+
+def test_collect_bank_layout_and_determinism(real):
+    assert real.env == "cheetah-run" and len(real) == 1200
+    np.testing.assert_array_equal(real.episode_lengths, [1000, 200])
+    assert set(real.styles) == {"cheetah/head_height", "cheetah/rootz"}
+    assert real.meta["policy"] == "noisy" and real.meta["versions"]["mujoco"] == "3.3.0"
+    again = collect_bank("cheetah-run", 1200, "noisy", seed=3, progress=False)
+    assert again.content_hash() == real.content_hash()
+    assert collect_bank("cheetah-run", 1200, "noisy", seed=4, progress=False).content_hash() != real.content_hash()
+    text = real.summary()
+    assert "cheetah-run" in text and "1200 steps" in text and "2 episodes" in text and "cheetah/rootz" in text
+
+
+def test_collect_bank_with_duck_typed_workers():
+    """Any object with collect(steps, policy, seed) works (the Ray layer passes proxies)."""
+    from flora.envs.worker import EnvWorker
+
+    events = []
+
+    class Lazy(Sequence):  # like a Ray proxy's pending result: computed on first use
+        def __init__(self, index, fn):
+            self.index, self.fn, self.value = index, fn, None
+
+        def _get(self):
+            if self.value is None:
+                events.append(("resolve", self.index))
+                self.value = self.fn()
+            return self.value
+
+        def __len__(self):
+            return len(self._get())
+
+        def __getitem__(self, i):
+            return self._get()[i]
+
+    class Proxy:
+        def __init__(self, index):
+            self.index, self.worker, self.calls = index, EnvWorker("cheetah", 1, index), []
+
+        def collect(self, steps, policy, seed):
+            self.calls.append((steps, seed))
+            events.append(("submit", self.index))
+            return Lazy(self.index, lambda: self.worker.collect(steps, policy, seed))
+
+    proxies = [Proxy(0), Proxy(1)]
+    bank = collect_bank("cheetah", 1500, "random", seed=1, workers=proxies, progress=False)
+    assert [p.calls[0][0] for p in proxies] == [1000, 500]
+    assert events == [("submit", 0), ("submit", 1), ("resolve", 0), ("resolve", 1)]  # chunks can run in parallel
+    np.testing.assert_array_equal(bank.episode_lengths, [1000, 500])
+    np.testing.assert_array_equal(np.unique(bank.episode), [0, 1])
+    local = collect_bank("cheetah", 1500, "random", seed=1, workers=[EnvWorker("cheetah", 1, i) for i in range(2)],
+                         progress=False)
+    assert local.content_hash() == bank.content_hash()
+
+
+def test_collect_bank_bad_input():
+    with pytest.raises(ConfigError, match="env"):
+        collect_bank("nope", 10, "random", 0, progress=False)
+    with pytest.raises(ConfigError, match="policy"):
+        collect_bank("cheetah", 10, "greedy", 0, progress=False)
+    with pytest.raises(ConfigError, match="steps"):
+        collect_bank("cheetah", 0, "random", 0, progress=False)
+
+
+def test_cli_collect(tmp_path, capsys):
+    out = tmp_path / "bank.npz"
+    assert cli_collect("button-press", 120, "noisy", 0, str(out)) == 0
+    bank = SegmentBank.load(out, env="button-press-v3")
+    assert len(bank) == 120 and bank.obs.shape == (120, 39) and set(bank.styles) == {"metaworld/hand_x"}
+    assert "button-press" in capsys.readouterr().out
+
+
+# -- behaviour policies ----------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["random", "noisy"])
+def test_policy_determinism_and_bounds(kind):
+    def run(seed):
+        pi = make_policy(kind, 5, np.random.default_rng(seed))
+        acts = []
+        for _ in range(4):
+            pi.reset()
+            acts += [pi.act(np.zeros(3)) for _ in range(30)]
+        return np.array(acts)
+
+    a, b, c = run(0), run(0), run(1)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert a.dtype == np.float32 and a.shape == (120, 5) and np.all(np.abs(a) <= 1)
+
+
+def test_noisy_policy_spans_modes_and_time_scales():
+    pi = NoisyPolicy(2, np.random.default_rng(0))
+    seen = Counter()
+    lag1 = {}
+    for _ in range(200):
+        pi.reset()
+        seen[pi.mode] += 1
+        if pi.mode == "correlated":
+            x = np.array([pi.act(None) for _ in range(300)])[:, 0]
+            lag1.setdefault(pi.params["tau"], []).append(np.corrcoef(x[:-1], x[1:])[0, 1])
+    assert set(seen) == set(NoisyPolicy.MODES)
+    assert set(lag1) == set(NoisyPolicy.TAUS)
+    # longer time scales are smoother: lag-1 autocorrelation grows with tau
+    means = [np.nanmean(lag1[t]) for t in sorted(lag1)]
+    assert means == sorted(means) and means[0] > 0.3 and means[-1] > 0.9
+
+
+def test_policy_registry():
+    with pytest.raises(ConfigError, match="policy"):
+        make_policy("agent", 3, np.random.default_rng(0))
+    with pytest.raises(ValueError, match="already"):
+        register_policy("random", POLICIES["random"])

@@ -1,0 +1,68 @@
+"""The offline trial end to end (inline): real bank, real oracle, real learner, real evaluation."""
+
+import json
+
+import numpy as np
+import pytest
+
+from flora.config import trial_config
+from flora.metrics import MemorySink
+from flora.trial import round_sizes, run_offline_trial
+
+
+def test_round_sizes_split_the_budget_exactly():
+    assert round_sizes(10, 3) == [4, 3, 3]
+    assert sum(round_sizes(97, 5)) == 97
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture
+def run(cache, monkeypatch, tiny_trial):
+    monkeypatch.setenv("FLORA_CACHE", str(cache))
+
+    def _run(**overrides):
+        sink = MemorySink()
+        return run_offline_trial(trial_config(tiny_trial, **overrides), sink=sink), sink
+
+    return _run
+
+
+@pytest.mark.parametrize("method", ["flora", "finetune", "surf", "flora+surf", "cotrain"])
+def test_every_method_runs_and_spends_exactly_its_budget(run, method):
+    result, sink = run(method=method)
+    assert result["labels_used"] == 20  # every oracle label counts; SURF's unlabelled pairs never reach it
+    assert result["method"] == method
+    for k in ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target", "retention"):
+        assert np.isfinite(result["metrics"][k]), k
+    assert 0.0 <= result["metrics"]["epic/target"] <= 1.0
+    steps = [s for s, _ in sink.records]
+    assert steps == sorted(steps) and steps[-1] == 20
+    json.dumps(result)  # the result is JSON-able as written by `flora adapt --json`
+
+
+def test_lora_trains_a_fraction_of_full(run):
+    lora, _ = run(method="flora", **{"adapter.rank": 16})
+    full, _ = run(method="finetune")
+    assert lora["trainable_params"] == 20960  # walker r=16: the reference's count
+    assert full["trainable_params"] == 139777
+
+
+def test_two_runs_same_seed_are_identical_and_seeds_differ(run):
+    a, _ = run(seed=3)
+    b, _ = run(seed=3)
+    c, _ = run(seed=4)
+    assert a["metrics"] == b["metrics"]
+    assert a["rounds"] == b["rounds"]
+    assert a["metrics"] != c["metrics"]
+
+
+def test_alpha_dial_zero_is_psi0(run):
+    result, _ = run(**{"eval.alphas": "0,1"})
+    zero, one = result["alpha_dial"]
+    for k in ("pref_acc/original", "pref_acc/target", "epic/original"):
+        assert zero[k] == pytest.approx(result["psi0"]["metrics"][k], abs=1e-6)
+        assert one[k] == pytest.approx(result["metrics"][k], abs=1e-6)
