@@ -130,6 +130,12 @@ class TrialCoordinator:
         transitions = held.transitions(c.eval.epic_transitions, rng, self.style)
         return pairs, transitions
 
+    def probe_inputs(self, held, n: int = 256) -> dict[str, np.ndarray]:
+        """``n`` held-out steps shared by every trial of this bank (seeded by the bank seed)."""
+        t = held.transitions(n, make_rng(self.cfg.bank.seed, "probe"), self.style)
+        return {"inputs": np.concatenate([t.obs, t.act], axis=1).astype(np.float32), "original": t.original,
+                "style": t.style}
+
     def evaluate(self, learner, data) -> dict[str, float]:
         from flora.rewards.evaluation import evaluate_reward
 
@@ -177,6 +183,8 @@ class TrialCoordinator:
         oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
         data = self.eval_data(held)
         before = self.psi0_metrics(psi0, learner, data)
+        probe = self.probe_inputs(held)
+        probe_psi0 = learner.reward(probe["inputs"])
         rng = make_rng(c.seed, "queries")
 
         from flora.preferences.selectors import candidates_for, select
@@ -204,6 +212,7 @@ class TrialCoordinator:
             dial.append({"scale": a, **self.evaluate(learner, data)})
         if c.eval.alphas:
             learner.set_scale(1.0)
+        probe_adapted = learner.reward(probe["inputs"])
         base_acc = before["pref_acc/original"]
         metrics = {**after, "retention": after["pref_acc/original"] / base_acc if base_acc > 0 else math.nan}
         result = {
@@ -216,6 +225,10 @@ class TrialCoordinator:
             "metrics": metrics,
             "alpha_dial": dial,
             "rounds": history,
+            # A fixed held-out probe of state-action pairs with both models' rewards: reports draw the
+            # t-SNE map of rewards (paper Fig. 2) from it without reloading any model.
+            "probe": {"inputs": probe["inputs"].round(5).tolist(), "original": probe["original"].tolist(),
+                      "style": probe["style"].tolist(), "psi0": probe_psi0.tolist(), "adapted": probe_adapted.tolist()},
             "trainable_params": int(learner.trainable_params()),
             "labels_used": int(oracle.used),
             "setup_s": t_setup,
