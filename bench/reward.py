@@ -332,12 +332,34 @@ def bench_peft(args: argparse.Namespace, ens: RewardEnsemble) -> None:
 # ---------------------------------------------------------------------------------------------- (e)
 
 def bench_trial(args: argparse.Namespace, ens: RewardEnsemble) -> None:
-    """(e) one ``flora adapt`` trial at budget 100 (offline tier): to be added by the trial's owner.
+    """(e) one ``flora adapt`` trial at budget 100 on walker, defaults otherwise (target <= 10 s).
 
-    Intended shape: build a TrialConfig(query.budget=100), time the whole trial wall clock and the share spent
-    in ``RewardLearner.update``, and ``record("e/trial_s", ...)`` (target <= 10 s).
+    The bank and ψ0 are built first (cached by content hash, as every later trial finds them), then timed:
+    the whole CLI command in a fresh process (imports included, what a user waits for) and the trial
+    in-process with bf16 training (the default) vs fp32, with the share spent in reward training.
     """
-    print("(e) flora adapt trial at budget 100: not wired yet (hook: bench_trial)")
+    from flora.config import trial_config
+    from flora.trial import run_offline_trial
+
+    def trial(bf16: bool) -> dict:
+        return run_offline_trial(trial_config(**{"query.budget": 100, "reward.bf16": bf16}))
+
+    trial(True), trial(False)  # warm the cache (bank, both ψ0s, ψ0 metrics)
+    cmd = [sys.executable, "-m", "flora.cli", "adapt", "--env", "walker", "--method", "flora", "--budget", "100"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True, cwd=Path.cwd())
+    record("e/trial_cli_wall_s", time.perf_counter() - t0, "{:.1f} s  (flora adapt, fresh process, warm cache)")
+    rows = {}
+    for bf16 in (True, False):
+        t0 = time.perf_counter()
+        r = trial(bf16)
+        rows[bf16] = (time.perf_counter() - t0, r)
+    record("e/trial_inprocess_bf16_s", rows[True][0], "{:.1f} s")
+    record("e/trial_inprocess_fp32_s", rows[False][0], "{:.1f} s")
+    record("e/trial_fp32_over_bf16", rows[False][0] / rows[True][0], "{:.2f}x")
+    for bf16, (_, r) in rows.items():
+        steps = sum(x.get("reward/steps", 0) for x in r["rounds"])
+        record(f"e/{'bf16' if bf16 else 'fp32'}_train_steps", steps, "{:.0f} Adam steps")
 
 
 SECTIONS = {"a": bench_relabel, "b": bench_merged, "c": bench_training, "d": bench_peft, "e": bench_trial}

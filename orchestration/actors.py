@@ -1,0 +1,230 @@
+"""Ray actors of one trial (issue #4, item 1). This is the ONLY module that calls ``ray.remote``.
+
+Each role actor hosts one plain flora object built from its frozen spec by the builders in
+:mod:`flora.roles` (``build_worker``, ``build_learner``, ``build_oracle``), as RLlib wraps its plain
+EnvRunner class (style.md §10 rule 1). The role hosts know nothing about bundles or timeouts: the
+options (resources, placement, restarts) are chosen by :mod:`orchestration.ray_roles` and
+:mod:`orchestration.ray_executor`. ``TrialHost`` is the coordinator's process and ``ProgressHub``
+the executor's mailbox of intermediate metrics.
+
+Why a host object instead of ``ray.remote(EnvWorker)`` directly: the role is built *lazily*, on the
+first call (normally :meth:`RoleHost.ready`), not in the actor's ``__init__``.
+
+* An exception raised in an actor constructor reaches the caller only as the text of an
+  ``ActorDiedError`` (the original exception object is not kept), so a bad spec would surface as a
+  wall of Ray traceback. Raised from a method, the same exception arrives as ``RayTaskError`` whose
+  ``cause`` is the original exception; ``ray_roles`` unwraps it (issue #4, item 2).
+* A restarted env worker (``max_restarts``) re-runs ``__init__`` and then the retried call
+  (``max_task_retries``); the retried call rebuilds the worker from the same spec. ``EnvWorker``
+  reseeds on every ``collect``, so the replayed call returns the same trajectories (issue #4, item 5).
+
+Contract of every role actor: ``ready() -> dict`` builds the role (raising its construction error)
+and reports pid, host and the wall time ``t`` it was done; ``get_attr(name)`` reads a plain
+attribute (``oracle.used``); the other methods forward to the hosted object with the same
+arguments and results (numpy / flora.types).
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from typing import Any, Callable
+
+import ray
+
+from flora.roles import build_learner, build_oracle, build_worker
+
+
+class RoleHost:
+    """Hosts one plain role object, built on first use from ``spec`` by ``build``.
+
+    ``spec`` may be None for a *warm* host started ahead of time (``warm()`` imports the role's
+    modules); ``configure(spec)`` gives it its spec before first use.
+    """
+
+    build: Callable[[Any], Any]
+    warm_imports: tuple[str, ...] = ()
+
+    def __init__(self, spec: Any = None):
+        self._spec = spec
+        self._obj: Any = None
+
+    def _role(self) -> Any:
+        if self._obj is None:
+            if self._spec is None:
+                raise RuntimeError(f"{type(self).__name__} has no spec: call configure(spec) first")
+            self._obj = type(self).build(self._spec)
+        return self._obj
+
+    def warm(self) -> float:
+        """Import the role's heavy modules now (torch for the learner); returns the seconds it took."""
+        import importlib
+
+        t = time.perf_counter()
+        for name in self.warm_imports:
+            importlib.import_module(name)
+        return time.perf_counter() - t
+
+    def configure(self, spec: Any) -> None:
+        """Set the spec of a warm host (before its role is built)."""
+        if self._obj is not None:
+            raise RuntimeError(f"{type(self).__name__} is already built")
+        self._spec = spec
+
+    def ready(self) -> dict[str, Any]:
+        """Build the role now; raises whatever its builder raises (a bad env name, a bad checkpoint)."""
+        self._role()
+        return {"pid": os.getpid(), "host": socket.gethostname(), "t": time.time()}
+
+    def get_attr(self, name: str) -> Any:
+        """A plain attribute or property of the hosted object (``used``, ``remaining``)."""
+        return getattr(self._role(), name)
+
+
+class EnvWorkerHost(RoleHost):
+    """``flora.envs.worker.EnvWorker`` built from a :class:`flora.roles.WorkerSpec`."""
+
+    build = staticmethod(build_worker)
+
+    def collect(self, steps: int, policy: str, seed: int) -> list:
+        # No progress callback across processes: the contract says remote callers omit it.
+        return self._role().collect(steps, policy, seed)
+
+    def info(self) -> dict:
+        return self._role().info()
+
+
+class LearnerHost(RoleHost):
+    """``flora.rewards.learner.RewardLearner`` built from a :class:`flora.roles.LearnerSpec`."""
+
+    build = staticmethod(build_learner)
+    warm_imports = ("torch", "flora.rewards.learner")
+
+    def update(self, new: Any, unlabelled: Any = None) -> dict:
+        return self._role().update(new, unlabelled)
+
+    def reward(self, inputs: Any) -> Any:
+        return self._role().reward(inputs)
+
+    def member_probs(self, pairs: Any) -> Any:
+        return self._role().member_probs(pairs)
+
+    def get_state(self) -> Any:
+        return self._role().get_state()
+
+    def set_state(self, state: Any) -> None:
+        return self._role().set_state(state)
+
+    def trainable_params(self) -> int:
+        return int(self._role().trainable_params())
+
+    def set_scale(self, scale: float) -> None:
+        return self._role().set_scale(scale)
+
+
+class OracleHost(RoleHost):
+    """``flora.preferences.oracle.ScriptedTeacher`` built from a :class:`flora.roles.OracleSpec`."""
+
+    build = staticmethod(build_oracle)
+
+    def label(self, pairs: Any) -> Any:
+        return self._role().label(pairs)
+
+    def set_thresholds(self, *args: Any, **kwargs: Any) -> None:
+        return self._role().set_thresholds(*args, **kwargs)
+
+
+class ProgressHub:
+    """Mailbox of intermediate trial metrics, drained by the executor (orchestration.md §4.3).
+
+    One hub per executor, outside every placement group (it needs no CPU). Coordinators ``report``
+    synchronously, so once a trial's ``run`` has returned, all its reports are already in the hub
+    and the executor can deliver them before the trial's outcome.
+    """
+
+    def __init__(self) -> None:
+        self._items: list[tuple[str, int, dict]] = []
+
+    def report(self, key: str, step: int, metrics: dict) -> None:
+        self._items.append((key, int(step), dict(metrics)))
+
+    def drain(self) -> list[tuple[str, int, dict]]:
+        out, self._items = self._items, []
+        return out
+
+
+class TrialHost:
+    """The trial coordinator's process: runs ``TrialCoordinator(cfg, RayRoles(...), sink).run()``.
+
+    ``run`` never raises: it returns ``{"ok": True, "result": ...}`` or ``{"ok": False, "error":
+    <the trial's own message>}`` so the executor gets a short reason instead of a Ray traceback.
+    The constructor only stores its arguments, so it cannot fail either.
+
+    Args:
+      key: the key its progress reports carry (the executor passes its unique trial tag).
+      config: the nested TrialConfig dict; validated again here, where it runs.
+      pg: the trial's placement group; children go to bundles 1.. (ray_roles.trial_bundles).
+      hub: the executor's ProgressHub actor, or None.
+      tag: prefix of the child actors' names (unique per trial).
+      env: environment variables to set before the trial (``FLORA_CACHE``: the driver's cache root,
+        so every trial of a sweep shares one bank and ψ0; on a cluster it must be shared storage).
+      timeouts: ``start_s`` / ``call_s`` / ``report_s`` bounds for child start-up, child calls and
+        progress reports (issue #4, item 2: nothing hangs forever).
+      t_created: wall time the executor created this actor (start-up cost in the result's stats).
+      warm_learner: a learner actor the executor started alongside this one (see RayRoles.learner).
+    """
+
+    def __init__(self, key: str, config: dict, pg: Any, hub: Any, tag: str, env: dict[str, str],
+                 timeouts: dict[str, float], t_created: float = 0.0, warm_learner: Any = None):
+        self.key, self.config, self.pg, self.hub, self.tag = key, config, pg, hub, tag
+        self.warm_learner = warm_learner
+        self.env, self.timeouts = dict(env), dict(timeouts)
+        self.t_created = t_created
+
+    def ready(self) -> dict[str, Any]:
+        return {"pid": os.getpid(), "host": socket.gethostname()}
+
+    def run(self) -> dict[str, Any]:
+        t_entry = time.time()
+        from orchestration.ray_roles import RayRoles, describe_role_error
+
+        os.environ.update(self.env)
+        try:
+            from flora.config import trial_config
+            from flora.trial import TrialCoordinator
+
+            cfg = trial_config(self.config)
+            roles = RayRoles(self.pg, cfg.resources, self.tag, start_timeout_s=self.timeouts["start_s"],
+                             call_timeout_s=self.timeouts["call_s"], warm_learner=self.warm_learner)
+            sink = _HubSink(self.hub, self.key, self.timeouts["report_s"])
+            result = TrialCoordinator(cfg, roles, sink).run()
+            result["orchestration"] = {"coordinator_start_s": t_entry - self.t_created if self.t_created else 0.0,
+                                       **roles.stats()}
+            return {"ok": True, "result": result}
+        except Exception as exc:  # noqa: BLE001 - the reason travels back as text (executors.py contract)
+            return {"ok": False, "error": describe_role_error(exc)}
+
+
+class _HubSink:
+    """MetricSink of a Ray trial: every ``log`` becomes one synchronous ``hub.report``."""
+
+    def __init__(self, hub: Any, key: str, timeout_s: float):
+        self.hub, self.key, self.timeout_s = hub, key, timeout_s
+
+    def log(self, metrics: Any, step: int) -> None:
+        if self.hub is not None:
+            ray.get(self.hub.report.remote(self.key, int(step), dict(metrics)), timeout=self.timeout_s)
+
+    def close(self) -> None:
+        return None
+
+
+# ------------------------------------------------------------------------------------- remote classes
+# Options that never change live here; per-trial options (bundle, CPUs, restarts, name) are set with
+# ``.options(...)`` by the caller.
+EnvWorkerActor = ray.remote(EnvWorkerHost)
+LearnerActor = ray.remote(LearnerHost)
+OracleActor = ray.remote(OracleHost)
+TrialCoordinatorActor = ray.remote(max_restarts=0)(TrialHost)
+ProgressHubActor = ray.remote(num_cpus=0, max_restarts=0)(ProgressHub)

@@ -1,0 +1,173 @@
+"""RayExecutor against the Executor contract (issue #4, items 3, 4 and 6).
+
+Same trial and seed on both executors gives bitwise-identical results; errors come back as the
+trial's own message; pruning stops a trial; no placement group outlives its trial.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.ray
+
+
+class _ListSink:
+    def __init__(self):
+        self.items = []
+
+    def log(self, metrics, step):
+        self.items.append((int(step), dict(metrics)))
+
+    def close(self):
+        return None
+
+
+def test_inline_and_ray_give_bitwise_identical_results(ray_local, flora_cache, tmp_path, monkeypatch, tiny_config,
+                                                       wait_outcome, live_flora_pgs):
+    from flora.config import trial_config
+    from flora.trial import run_offline_trial
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    sink = _ListSink()
+    inline = run_offline_trial(trial_config(tiny_config), sink=sink)  # fills the session cache
+    # The Ray trial gets an empty cache: it collects the bank and pretrains ψ0 on its own actors.
+    monkeypatch.setenv("FLORA_CACHE", str(tmp_path / "ray-cache"))
+    reports = []
+    ex = RayExecutor(1)
+    try:
+        assert ex.free_slots() == 1
+        ex.submit(TrialRequest("same-seed", tiny_config), lambda key, step, m: reports.append((key, step, m)))
+        assert ex.free_slots() == 0
+        out = wait_outcome(ex, 120)
+        assert ex.free_slots() == 1
+    finally:
+        ex.shutdown()
+
+    assert out.ok, out.error
+    ray_result = out.result
+    # Same bank content: the ψ0 cache key hashes the bank's contents, so equal names mean equal banks.
+    assert Path(ray_result["psi0"]["path"]).name == Path(inline["psi0"]["path"]).name
+    assert ray_result["psi0"]["metrics"] == inline["psi0"]["metrics"]  # exact float equality
+    assert ray_result["metrics"] == inline["metrics"]
+    assert ray_result["rounds"] == inline["rounds"]
+    for key in ("labels_used", "trainable_params", "alpha_dial", "method", "config"):
+        assert ray_result[key] == inline[key], key
+    # Progress arrives in order, all of it before the outcome, and equals what the inline sink saw.
+    assert [(s, m) for _, s, m in reports] == sink.items
+    assert {k for k, _, _ in reports} == {"same-seed"}
+    assert set(ray_result["orchestration"]) >= {"start", "calls", "pg_wait_s"}
+    assert live_flora_pgs() == []
+
+
+def test_role_start_errors_are_the_roles_own_message(ray_local):
+    from ray.util.placement_group import placement_group, remove_placement_group
+
+    from flora.config import trial_config
+    from flora.errors import DataError
+    from flora.roles import LearnerSpec, WorkerSpec, build_learner, build_worker
+    from orchestration.ray_roles import RayRoles, RoleFailed, trial_bundles
+
+    cfg = trial_config({})
+    pg = placement_group(trial_bundles(cfg.resources), strategy="PACK", name="flora-test-start-errors")
+    try:
+        ray_local.get(pg.ready(), timeout=60)
+        roles = RayRoles(pg, cfg.resources, "flora-test-start-errors", start_timeout_s=60, call_timeout_s=60)
+
+        with pytest.raises(KeyError) as inline_err:
+            build_worker(WorkerSpec("no-such-env", 0, 0))
+        (worker,) = roles.env_workers([WorkerSpec("no-such-env", 0, 0)])
+        with pytest.raises(RoleFailed) as ray_err:
+            len(worker.collect(10, "noisy", 0))  # collect's result is lazy: the error comes on first use
+        msg = str(ray_err.value)
+        assert msg.startswith("env worker 0 failed to start")
+        assert inline_err.value.args[0] in msg
+        assert "Traceback" not in msg and "RayTaskError" not in msg and "\n" not in msg
+
+        spec = LearnerSpec("/no/such/psi0", 30, "lora", "supervised", cfg.reward, cfg.adapter, cfg.scheme, 50, seed=0)
+        with pytest.raises(DataError) as inline_data:
+            build_learner(spec)
+        learner = roles.learner(spec)
+        with pytest.raises(DataError) as ray_data:  # a FloraError keeps its type and text
+            learner.trainable_params()
+        assert str(ray_data.value) == str(inline_data.value)
+    finally:
+        remove_placement_group(pg)
+
+
+def test_trial_errors_come_back_as_the_trials_message(ray_local, flora_cache, tiny_config, wait_outcome,
+                                                      live_flora_pgs):
+    from flora.config import trial_config
+    from flora.errors import DataError
+    from flora.trial import run_offline_trial
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    bad_bank = {**tiny_config, "bank": {"path": "/no/such/bank.npz"}}
+    with pytest.raises(DataError) as inline_err:
+        run_offline_trial(trial_config(bad_bank))
+    with RayExecutor(1) as ex:
+        ex.submit(TrialRequest("bad-bank", bad_bank))
+        out = wait_outcome(ex, 60)
+        assert (out.key, out.ok, out.error) == ("bad-bank", False, str(inline_err.value))
+
+        ex.submit(TrialRequest("bad-config", {"method": "nope"}))  # never reaches Ray
+        out = wait_outcome(ex, 5)
+        assert not out.ok and out.error.startswith("method: unknown method 'nope'")
+    assert live_flora_pgs() == []
+
+
+def test_pruning_stops_the_trial_and_releases_it(ray_local, flora_cache, tiny_config, wait_outcome, live_flora_pgs):
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    seen = []
+    with RayExecutor(1) as ex:
+        ex.submit(TrialRequest("prune-me", tiny_config), lambda key, step, m: seen.append(step) or True)
+        out = wait_outcome(ex, 90)
+    assert out.pruned and not out.ok and out.result == {}
+    assert seen[0] == 10  # the first round's report (budget 20 over 2 rounds)
+    assert live_flora_pgs() == []
+
+
+def test_run_trial_on_both_executors(ray_local, flora_cache, tiny_config):
+    from flora.errors import ConfigError
+    from orchestration.cluster import run_trial
+
+    with pytest.raises(ConfigError, match="executor"):
+        run_trial(tiny_config, "slurm")
+    with pytest.raises(ConfigError, match="query.budget"):
+        run_trial({**tiny_config, "query": {"budget": 0}}, "ray")  # validated before any Ray work
+    steps = []
+    on_ray = run_trial(tiny_config, "ray", progress=lambda step, m: steps.append(step))
+    inline = run_trial(tiny_config, "inline")
+    assert on_ray["metrics"] == inline["metrics"]
+    assert steps == [10, 20, 20]
+
+
+def test_two_trials_in_flight_respect_max_concurrency(ray_local, flora_cache, tiny_config, wait_outcome,
+                                                      live_flora_pgs):
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    # 0.1 + 0.1 + 0.5 + 0.3 = 1 CPU per trial, so two fit the 2-CPU test cluster side by side.
+    small = {**tiny_config, "resources": {"learner_cpus": 0.5, "cpus_per_env_worker": 0.3}}
+    outcomes = []
+    with RayExecutor(2) as ex:
+        assert ex.free_slots() == 2
+        ex.submit(TrialRequest("a", small))
+        assert ex.free_slots() == 0  # until its bundles are placed
+        t0 = time.monotonic()
+        while ex.free_slots() == 0 and time.monotonic() - t0 < 30:
+            outcomes += ex.poll(5.0)  # returns as soon as the slot opens, not after 5 s
+        assert ex.free_slots() == 1 and not outcomes
+        ex.submit(TrialRequest("b", small))
+        outcomes.append(wait_outcome(ex, 90))
+        outcomes.append(wait_outcome(ex, 90))
+        assert ex.free_slots() == 2
+    assert sorted(o.key for o in outcomes) == ["a", "b"] and all(o.ok for o in outcomes), outcomes
+    assert outcomes[0].result["metrics"] == outcomes[1].result["metrics"]  # same config and seed
+    assert live_flora_pgs() == []
