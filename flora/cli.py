@@ -210,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
         add_sweep_parser = None
     if add_sweep_parser is not None:
         add_sweep_parser(sub)
+    try:
+        from dashboards.cli import add_report_parser
+    except ImportError:
+        add_report_parser = None
+    if add_report_parser is not None:
+        add_report_parser(sub)
     return p
 
 

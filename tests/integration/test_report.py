@@ -1,0 +1,274 @@
+"""``flora report`` on a real small sweep, a partial one, an empty one and an unknown one (issue #7, item 4).
+
+One module-scoped sweep: a tiny spec of two methods × two budgets × two seeds (4 trials, 8 trial runs of
+flora's real offline trial), multi-objective so the Pareto front is drawn. The partial and empty cases
+work on copies of its stores, changed the way a crashed or just-started sweep leaves them, so the
+module runs only that one sweep (about 40 s on 2 cores).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+optuna = pytest.importorskip("optuna")
+pytest.importorskip("mlflow")
+pytest.importorskip("sklearn")
+
+from mlflow import MlflowClient  # noqa: E402
+
+from dashboards.cli import main as report_main  # noqa: E402
+from sweeps.cli import main as sweep_main  # noqa: E402
+
+NAME = "report-test"
+SPEC = f"""
+name: {NAME}
+mode: offline
+method: grid
+seed: 0
+metrics:
+  - {{name: pref_acc/target, goal: maximize}}
+  - {{name: retention, goal: maximize}}
+parameters:
+  method: {{values: [flora, finetune]}}
+  query.budget: {{values: [10, 20]}}
+base:
+  env: {{name: walker-walk}}
+  bank: {{steps: 3000}}
+  psi0: {{queries: 50}}
+  query: {{rounds: 2}}
+  eval: {{pairs: 100, epic_transitions: 100}}
+seeds: 2
+"""
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclass
+class Stores:
+    root: Path
+    tracking: str
+    storage: str
+
+
+def report_cache(tmp_path_factory) -> Path:
+    """FLORA_CACHE shared with test_report_browser.py: the same bank/ψ0 sizes are built once per session."""
+    return tmp_path_factory.getbasetemp() / "flora-report-cache"
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report-sweep")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLORA_CACHE", str(report_cache(tmp_path_factory)))
+    mp.chdir(root)
+    (root / "spec.yaml").write_text(SPEC)
+    stores = Stores(root, f"sqlite:///{root}/mlflow.db", f"sqlite:///{root}/optuna.db")
+    try:
+        rc = sweep_main(["sweep", "run", str(root / "spec.yaml"), "--inline", "--storage", stores.storage,
+                         "--tracking-uri", stores.tracking])
+        assert rc == 0
+        yield stores
+    finally:
+        mp.undo()
+
+
+def _copy(stores: Stores, dst: Path) -> Stores:
+    """Copies of both databases (artifact URIs still point at the original run artifacts: read-only use)."""
+    import sqlite3
+
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("mlflow.db", "optuna.db"):  # the backup API: a plain file copy can miss a live WAL
+        with sqlite3.connect(stores.root / name) as src, sqlite3.connect(dst / name) as out:
+            src.backup(out)
+    return Stores(dst, f"sqlite:///{dst}/mlflow.db", f"sqlite:///{dst}/optuna.db")
+
+
+def _report(stores: Stores, out: Path, *extra: str, name: str = NAME) -> int:
+    return report_main(["report", name, "--out", str(out), "--tracking-uri", stores.tracking, *extra])
+
+
+def _table(md: str, title: str, header: bool = False):
+    """The body rows of the markdown table under ``### title`` as cell lists (with ``header``: also the labels)."""
+    block = md.split(f"### {title}", 1)[1].split("\n### ", 1)[0].split("\n## ", 1)[0]
+    lines = [[c.strip() for c in ln.strip().strip("|").split("|")] for ln in block.splitlines() if ln.startswith("|")]
+    return (lines[0], lines[2:]) if header else lines[2:]
+
+
+def _cell(text: str) -> tuple[float, float, str]:
+    """``**0.620 ± 0.050**`` -> (0.62, 0.05, "best"); italics -> "worst"."""
+    mark = "best" if text.startswith("**") else "worst" if text.startswith("_") else ""
+    mean, _, se = text.strip("*_").partition(" ± ")
+    return float(mean), float(se) if se else math.nan, mark
+
+
+def _per_seed(client: MlflowClient, run_id: str, tmp: Path) -> list[dict]:
+    """The trial results the controller logged, read independently of dashboards/."""
+    paths = [f.path for f in client.list_artifacts(run_id, "results")]
+    return [json.loads(Path(client.download_artifacts(run_id, p, str(tmp))).read_text()) for p in paths]
+
+
+def _assert_png(path: Path) -> None:
+    import matplotlib.image
+
+    assert path.read_bytes()[:8] == PNG, f"{path} is not a PNG"
+    img = matplotlib.image.imread(path)
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100, (path, img.shape)
+    assert float(np.std(img[..., :3])) > 0.01, f"{path} is blank"
+
+
+# ------------------------------------------------------------------------------------------------ complete
+def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert _report(sweep, out, "--storage", sweep.storage) == 0
+    printed = capsys.readouterr().out
+    assert f"sweep {NAME}: 4 of 4 trials finished" in printed
+    md, page = (out / "report.md").read_text(), (out / "index.html").read_text()
+
+    # Table I: one row per task × budget × method, mean ± s.e. over the two seeds, from the logged results.
+    client = MlflowClient(sweep.tracking)
+    exp = client.get_experiment_by_name(f"flora/walker-walk/{NAME}")
+    (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
+    children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
+    by_cell = {(r.data.tags["budget"], r.data.tags["method"]): r for r in children}
+    names, rows = _table(md, "Table I: methods × tasks × budgets", header=True)
+    assert [(r[0], r[1], r[2]) for r in rows] == [("walker-walk", b, m) for b in ("10", "20")
+                                                  for m in ("flora", "finetune")]
+    columns = {"original acc.": "pref_acc/original", "style acc.": "pref_acc/target", "retention": "retention"}
+    for row in rows:
+        run = by_cell[(row[1], row[2])]
+        assert row[4] == f"#{run.data.tags['optuna.trial_number']}" and row[5] == "2"
+        seeds = _per_seed(client, run.info.run_id, tmp_path / run.info.run_id)
+        assert len(seeds) == 2
+        for label, key in columns.items():
+            vals = np.array([s["metrics"][key] for s in seeds])
+            mean, se, _ = _cell(row[names.index(label)])
+            assert mean == pytest.approx(vals.mean(), abs=6e-4), (row, key)
+            assert se == pytest.approx(vals.std(ddof=1) / np.sqrt(2), abs=6e-4), (row, key)
+            assert mean == pytest.approx(run.data.metrics[f"final/{key}"], abs=6e-4)  # the controller's seed mean
+    # Best (bold) and worst (italics) per column within each budget block.
+    for block in (rows[:2], rows[2:]):
+        for label in columns:
+            a, b = (_cell(r[names.index(label)]) for r in block)
+            if a[0] != b[0]:
+                hi, lo = (a, b) if a[0] > b[0] else (b, a)
+                assert (hi[2], lo[2]) == ("best", "worst"), (label, block)
+
+    # The EPIC table compares ψ0 with the adapted reward against original, target and style.
+    epic = _table(md, "EPIC distances: ψ0 vs adapted")
+    assert len(epic) == 4 and all(len(r) == 11 for r in epic)
+    psi0 = {r[5] for r in epic}
+    assert len(psi0) == 1, "one ψ0 for the whole bank"
+
+    # Figures: every one the data supports exists, is a real PNG and is on the page; the rest say why not.
+    figs = {p.name for p in (out / "figures").glob("*.png")}
+    assert figs == {"accuracy_vs_budget.png", "epic_vs_budget.png", "pareto_front.png", "tsne_walker-walk.png"}
+    for name in figs:
+        _assert_png(out / "figures" / name)
+    srcs = re.findall(r'<img src="([^"]+)"', page)
+    assert sorted(srcs) == sorted(f"figures/{n}" for n in figs)
+    assert all(f"](figures/{n})" in md for n in figs)
+    for reason in ("no online metrics in this sweep", "the sweep does not vary adapter.rank",
+                   "the sweep does not vary adapter.alpha", "no alpha dial in this sweep"):
+        assert reason in page and reason in md
+    pareto = _table(md, "Pareto set")
+    assert {r[0] for r in pareto} == {f"#{t.number}" for t in optuna.load_study(
+        study_name=NAME, storage=sweep.storage).best_trials}
+
+    # The same files are artifacts of the parent run.
+    logged = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
+    assert {"report/index.html", "report/report.md", "report/figures"} <= logged
+    assert {a.path.rsplit("/", 1)[1] for a in client.list_artifacts(parent.info.run_id, "report/figures")} == figs
+
+
+def test_rank_ablation_figure_from_records(tmp_path):
+    """The rank ablation (paper Fig. 6) appears when LoRA ranks vary; checked on in-memory records, so
+    this module still runs one sweep only."""
+    from dashboards import figures
+    from dashboards.tables import TrialRecord
+
+    trials = []
+    for i, rank in enumerate((2, 8, 32)):
+        tags = {"method": "flora", "adapter": "lora", "env": "walker-walk", "budget": "50", "rank": str(rank),
+                "alpha": "16", "seed": "0,1", "flora.state": "COMPLETE"}
+        results = [{"metrics": {"pref_acc/original": 0.8 - rank / 800 + s / 100, "pref_acc/target": 0.6 + rank / 100,
+                                "retention": 0.95},
+                    "psi0": {"metrics": {"pref_acc/original": 0.82}}} for s in (0, 1)]
+        trials.append(TrialRecord(i, f"run{i}", f"t{i}", "FINISHED", tags, {}, results))
+    (fig,) = figures.draw_rank(trials, ("pref_acc/target", "maximize"), tmp_path)
+    _assert_png(fig.path)
+    assert figures.draw_alpha(trials, ("pref_acc/target", "maximize"), tmp_path).startswith("the sweep does not vary")
+
+
+# ------------------------------------------------------------------------------------------------ partial
+def test_partial_sweep_says_what_is_missing(sweep, tmp_path, capsys, monkeypatch):
+    """A resumed sweep (run_cap raised to 8) with one trial in flight and one failed trial."""
+    monkeypatch.chdir(tmp_path)  # no .flora/optuna.db here: the MLflow-only run below reads no study
+    part = _copy(sweep, tmp_path / "stores")
+    study = optuna.load_study(study_name=NAME, storage=part.storage)
+    study.ask()  # RUNNING: asked, not yet reported (it has no MLflow run)
+    failed = study.ask()
+    study.tell(failed, state=optuna.trial.TrialState.FAIL)
+    client = MlflowClient(part.tracking)
+    exp = client.get_experiment_by_name(f"flora/walker-walk/{NAME}")
+    (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
+    client.set_tag(parent.info.run_id, "flora.run_cap", "8")
+    run = client.create_run(exp.experiment_id, run_name=f"t{failed.number:04d}-lora-r16-a16-b10", tags={
+        "mlflow.parentRunId": parent.info.run_id, "flora.kind": "trial", "optuna.trial_number": str(failed.number),
+        "method": "flora", "adapter": "lora", "env": "walker-walk", "budget": "10", "seed": "0,1",
+        "flora.state": "FAIL", "flora.error": "RuntimeError: worker died (test)"})
+    client.set_terminated(run.info.run_id, "FAILED")
+
+    out = tmp_path / "with-study"
+    assert _report(part, out, "--storage", part.storage, "--no-log") == 0
+    status = "4 of 8 trials finished; RUNNING: 1; FAILED: 1"
+    printed = capsys.readouterr().out
+    assert status in printed and "logged to the parent run" not in printed, "--no-log logs nothing"
+    md, page = (out / "report.md").read_text(), (out / "index.html").read_text()
+    assert status in md and status in page
+    unfinished = _table(md, "Trials that did not complete")
+    assert unfinished == [[f"#{failed.number}", f"t{failed.number:04d}-lora-r16-a16-b10", "FAIL",
+                           "RuntimeError: worker died (test)", ""]]
+    assert len(_table(md, "Table I: methods × tasks × budgets")) == 4, "the finished trials are still reported"
+
+    out = tmp_path / "mlflow-only"  # without the study the RUNNING trial is invisible: MLflow has no run for it
+    assert _report(part, out, "--no-log") == 0
+    assert "4 of 8 trials finished; FAILED: 1" in (out / "report.md").read_text()
+
+
+# ------------------------------------------------------------------------------------------------ empty / unknown
+def test_empty_and_unknown_sweeps_say_so(sweep, tmp_path, capsys, monkeypatch):
+    from orchestration.tracking import Tracker
+
+    monkeypatch.chdir(tmp_path)
+    stores = _copy(sweep, tmp_path / "stores")
+    tracker = Tracker(stores.tracking)  # a sweep that has just started: its parent run, no trial yet
+    tracker.open_parent(tracker.experiment_id("flora/walker-walk/just-started"), "just-started", None,
+                        {"optuna.study_name": "just-started", "flora.run_cap": "6",
+                         "flora.metrics": "pref_acc/target", "flora.directions": "maximize"})
+    out = tmp_path / "empty"
+    assert _report(stores, out, "--no-log", name="just-started") == 0
+    md = (out / "report.md").read_text()
+    assert "0 of 6 trials finished" in md and "No finished trials yet" in md
+    assert not list((out / "figures").glob("*.png"))
+
+    out = tmp_path / "unknown"
+    assert _report(stores, out, name="no-such-sweep") == 0
+    printed = capsys.readouterr().out
+    assert "no sweep named 'no-such-sweep'" in printed and "just-started" in printed and NAME in printed
+    assert "No sweep named 'no-such-sweep'" in html.unescape((out / "index.html").read_text())
+
+    missing = tmp_path / "nowhere" / "mlflow.db"
+    out = tmp_path / "no-db"
+    assert report_main(["report", NAME, "--out", str(out), "--tracking-uri", f"sqlite:///{missing}"]) == 0
+    assert f"no MLflow database at sqlite:///{missing}" in (out / "report.md").read_text()
+    assert not missing.exists(), "reading must not create a database"
+
+    (tmp_path / "a-file").write_text("")
+    assert _report(stores, tmp_path / "a-file") == 2
