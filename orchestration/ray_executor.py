@@ -44,7 +44,7 @@ from typing import Any
 import ray
 from ray.exceptions import RayError
 from ray.util.placement_group import placement_group, remove_placement_group
-from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
+from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
 from orchestration.actors import LearnerActor, ProgressHubActor, TrialCoordinatorActor
 from orchestration.executors import ProgressFn, TrialOutcome, TrialRequest, describe_error
@@ -181,7 +181,11 @@ class RayExecutor:
             ray.init(address=address or None, **kwargs)
             self._owns_ray = True
         if self._hub is None:
-            self._hub = ProgressHubActor.remote()
+            # A 0-CPU actor lands on any node; the hub must live as long as this driver, so pin it to the
+            # driver's own node (found by the cluster drill: a hub on a killed worker failed every later trial).
+            here = ray.get_runtime_context().get_node_id()
+            self._hub = ProgressHubActor.options(
+                scheduling_strategy=NodeAffinitySchedulingStrategy(here, soft=False)).remote()
 
     def _step(self) -> list[TrialOutcome]:
         out, self._done = self._done, []
@@ -235,6 +239,8 @@ class RayExecutor:
         except RayError as exc:
             for trial in self._trials.values():
                 trial.error = trial.error or str(unwrap(exc, "progress hub"))
+            _quietly(ray.kill, self._hub)
+            self._hub = None  # the next submit starts a fresh hub; the trials above are retried by the controller
             return
         for tag, step, metrics in items:
             trial = self._trials.get(tag)

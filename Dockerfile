@@ -1,0 +1,52 @@
+# The flora image: one image for every flora service of docker-compose.yml - the Ray head, the Ray
+# workers, the sweep submitter, the MLflow server and optuna-dashboard. Ray needs the same Ray and
+# Python versions on every node and its Jobs API needs ray[default]; the MLflow server needs the
+# Postgres driver that the official MLflow image lacks. All of it comes from pyproject.toml.
+#
+#   docker build -t flora .            (docker compose builds it as part of `docker compose up --build`)
+FROM python:3.11-slim
+
+# OMP_NUM_THREADS: one intra-op thread per process, as Ray runs several role actors per trial on a node.
+# MUJOCO_GL: the offline trials never render (egl or osmesa only for videos).
+# FLORA_CACHE: the bank/psi0 cache; mount storage that every Ray node shares there (compose: a volume).
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    OMP_NUM_THREADS=1 \
+    MUJOCO_GL=disable \
+    FLORA_CACHE=/cache
+
+# tini reaps the processes `ray start --block` leaves behind and forwards SIGTERM (docker stop).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends tini \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /app
+
+# Dependencies first, in their own layer: it is rebuilt only when pyproject.toml changes.
+COPY pyproject.toml README.md ./
+RUN for p in flora orchestration sweeps dashboards; do mkdir -p "$p" && touch "$p/__init__.py"; done \
+    && pip install . "optuna-dashboard==0.21.*" \
+    && pip uninstall -y flora-rl \
+    && rm -rf flora orchestration sweeps dashboards build
+
+COPY flora ./flora
+COPY orchestration ./orchestration
+COPY sweeps ./sweeps
+COPY dashboards ./dashboards
+# The image must hold what docker-compose.yml runs: ray[default] 2.61 (Jobs API, dashboard), the
+# Postgres driver, the MLflow server, optuna-dashboard and the flora CLI; the build fails otherwise.
+RUN pip install --no-deps . && rm -rf build \
+    && python -c "import ray, ray.dashboard, aiohttp, psycopg2, mlflow, optuna, optuna_dashboard; \
+assert ray.__version__.startswith('2.61'), ray.__version__" \
+    && flora --help > /dev/null
+
+# A non-root user; the cache and artifact folders belong to it, so named volumes mounted there do too.
+RUN useradd --create-home --uid 1000 flora \
+    && mkdir -p /cache /mlartifacts \
+    && chown -R flora:flora /cache /mlartifacts /app
+USER flora
+
+ENTRYPOINT ["/usr/bin/tini", "--"]
+CMD ["flora", "--help"]

@@ -1,0 +1,16 @@
+# Preference budget: how many style labels each method needs (algorithms.md §10, tier 0 budgets).
+name: budget
+description: All five methods x preference budgets on walker-walk, offline tier
+mode: offline
+method: grid
+seed: 0
+metric: {name: pref_acc/target, goal: maximize}
+parameters:
+  method: {values: [flora, finetune, surf, flora+surf, cotrain]}
+  query.budget: {values: [10, 25, 50, 100]}
+base:
+  env: {name: walker-walk}
+  query: {rounds: 5}
+seeds: 3
+max_concurrency: 2
+max_retries: 1

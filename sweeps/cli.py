@@ -1,0 +1,200 @@
+"""``flora sweep run|status|pareto`` (issue #5, item 4; orchestration.md §5.1 "CLI").
+
+``flora/cli.py`` calls :func:`add_sweep_parser` on its subparsers; every handler returns an exit code
+(0 ok, 1 the sweep stopped on failures, 2 bad input: spec, storage or study name; 130 interrupted).
+optuna, mlflow and ray are imported inside handlers only, so ``flora --help`` stays fast.
+
+``sweep run`` validates the whole spec before touching any storage: a bad spec exits 2 with a message
+naming the key, and creates no Optuna study or trial and no MLflow run. Rerunning the same command
+resumes (sweeps.resume). ``python -m sweeps.cli sweep run SPEC`` works without flora/cli.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from flora.errors import FloraError
+
+STORAGE_ENV, TRACKING_ENV = "FLORA_OPTUNA_STORAGE", "MLFLOW_TRACKING_URI"
+
+
+def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
+    """Register ``sweep run``, ``sweep status`` and ``sweep pareto`` on an argparse subparsers object."""
+    sweep = subparsers.add_parser("sweep", help="Optuna sweeps over trial configs, tracked in MLflow")
+    sub = sweep.add_subparsers(dest="sweep_command", required=True)
+
+    run = sub.add_parser("run", help="create or resume a sweep from a YAML spec (idempotent)")
+    run.add_argument("spec", help="sweep YAML (see sweeps/quickstart.yaml)")
+    run.add_argument("--inline", action="store_true", help="run trials in this process, without Ray")
+    run.add_argument("--max-concurrency", type=int, default=None, metavar="N", help="trial runs in flight (Ray)")
+    run.add_argument("--storage", default=None, metavar="URL",
+                     help=f"Optuna storage (overrides ${STORAGE_ENV} and the spec; default sqlite:///.flora/optuna.db)")
+    run.add_argument("--tracking-uri", default=None, metavar="URL",
+                     help=f"MLflow tracking URI (overrides ${TRACKING_ENV} and the spec; default sqlite:///mlflow.db)")
+    run.add_argument("--force", action="store_true", help="continue a study whose spec changed")
+    run.add_argument("--smoke", action="store_true", help="2 tiny trials, study <name>-smoke (a quick check)")
+    run.set_defaults(func=cmd_sweep_run)
+
+    status = sub.add_parser("status", help="trial counts and best trials of a sweep")
+    status.add_argument("name", help="sweep (study) name")
+    status.add_argument("--storage", default=None, metavar="URL", help=f"Optuna storage (default ${STORAGE_ENV})")
+    status.set_defaults(func=cmd_sweep_status)
+
+    pareto = sub.add_parser("pareto", help="the Pareto set (or best trials) of a sweep")
+    pareto.add_argument("name", help="sweep (study) name")
+    pareto.add_argument("--csv", action="store_true", help="print CSV instead of a table")
+    pareto.add_argument("--storage", default=None, metavar="URL", help=f"Optuna storage (default ${STORAGE_ENV})")
+    pareto.set_defaults(func=cmd_sweep_pareto)
+    return sweep
+
+
+def _error(exc: BaseException) -> int:
+    print(f"flora: error: {exc}", file=sys.stderr)
+    return getattr(exc, "exit_code", 2)
+
+
+def _executor(args, max_concurrency: int):
+    from orchestration.executors import InlineExecutor
+
+    make = getattr(args, "make_executor", None)
+    if make is not None:
+        return make(max_concurrency)
+    if args.inline:
+        return InlineExecutor()
+    try:
+        from orchestration.ray_executor import RayExecutor
+    except ImportError as exc:
+        print(f"flora: warning: the Ray executor is not available ({exc}); running trials inline", file=sys.stderr)
+        return InlineExecutor()
+    return RayExecutor(max_concurrency)
+
+
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def cmd_sweep_run(args: argparse.Namespace) -> int:
+    """Validate, then create-or-resume and run the sweep; print the best trials and dashboard commands."""
+    from sweeps.resume import DEFAULT_STORAGE, DEFAULT_TRACKING_URI, resolve_url
+    from sweeps.spec import load_spec, smoke
+
+    try:  # everything up to here touches no storage (issue #5, item 4)
+        sweep = load_spec(args.spec)
+        if args.smoke:
+            sweep = smoke(sweep)
+        sweep.check_runnable()
+        if args.max_concurrency is not None and args.max_concurrency < 1:
+            raise FloraError(f"--max-concurrency: must be >= 1, got {args.max_concurrency}")
+        storage = resolve_url(args.storage, STORAGE_ENV, sweep.storage, DEFAULT_STORAGE)
+        tracking = resolve_url(args.tracking_uri, TRACKING_ENV, sweep.tracking_uri, DEFAULT_TRACKING_URI)
+    except FloraError as exc:
+        return _error(exc)
+
+    from sweeps.controller import SweepAborted, SweepController
+    from sweeps.report import format_summary
+
+    concurrency = 1 if args.inline else (args.max_concurrency or sweep.max_concurrency)
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM -> the same clean stop as Ctrl-C
+    executor = controller = None
+    try:
+        executor = _executor(args, concurrency)
+        controller = SweepController(sweep, storage, tracking, executor, force=args.force)
+        result = controller.run()
+        code = 0
+    except SweepAborted as exc:
+        result, code = getattr(controller, "result", None), _error(exc)
+    except FloraError as exc:
+        return _error(exc)
+    except KeyboardInterrupt:
+        print("flora: interrupted; rerun the same command to resume the sweep", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if executor is not None:
+            executor.shutdown()
+    if result is not None:
+        print(format_summary(result, sweep.directions, sweep.metric_names))
+    return code
+
+
+def _load(name: str, storage_arg: str | None):
+    """The study ``name`` from storage, or a FloraError that lists the studies there."""
+    import optuna
+
+    from sweeps.resume import DEFAULT_STORAGE, absolute_sqlite, make_storage, resolve_url
+
+    url = resolve_url(storage_arg, STORAGE_ENV, None, DEFAULT_STORAGE)
+    if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
+        raise FloraError(f"--storage: no Optuna database at {url}")
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = make_storage(absolute_sqlite(url))
+    try:
+        return optuna.load_study(study_name=name, storage=storage), url
+    except KeyError:
+        names = optuna.get_all_study_names(storage)
+        raise FloraError(f"no sweep named {name!r} in {url}; studies there: {names or 'none'}") from None
+
+
+def _metric_names(study) -> list[str]:
+    return study.metric_names or [f"values_{i}" for i in range(len(study.directions))]
+
+
+def cmd_sweep_status(args: argparse.Namespace) -> int:
+    """Counts per trial state, live vs stale RUNNING trials, and the best trials."""
+    from collections import Counter
+
+    from sweeps.report import best_rows, format_table
+    from sweeps.resume import STALE_S, Owner, is_stale
+
+    try:
+        study, url = _load(args.name, args.storage)
+    except FloraError as exc:
+        return _error(exc)
+    names = _metric_names(study)
+    trials = study.get_trials(deepcopy=False)
+    counts = Counter(t.state.name for t in trials)
+    stale = sum(1 for t in trials if t.state.name == "RUNNING" and is_stale(t, Owner(), STALE_S))
+    attrs = study.user_attrs
+    print(f"sweep {study.study_name} ({url})")
+    print(f"  objectives: " + ", ".join(f"{n} ({d.name.lower()})" for n, d in zip(names, study.directions)))
+    print(f"  spec hash: {attrs.get('flora.spec_sha', '?')}   MLflow parent run: {attrs.get('mlflow.parent_run_id', '?')}")
+    order = ("COMPLETE", "PRUNED", "RUNNING", "WAITING", "FAIL")
+    print("  trials: " + ", ".join(f"{counts.get(s, 0)} {s}" for s in order)
+          + (f" ({stale} RUNNING look stale: rerun `flora sweep run` to recover them)" if stale else ""))
+    title = "Pareto set" if len(study.directions) > 1 else "Best trials"
+    print(f"{title}:")
+    print(format_table(best_rows(study, names), names))
+    return 0
+
+
+def cmd_sweep_pareto(args: argparse.Namespace) -> int:
+    """The Pareto set (multi-objective) or the best trials (single), as a table or ``--csv``."""
+    from sweeps.report import best_rows, format_table, rows_to_csv
+
+    try:
+        study, _ = _load(args.name, args.storage)
+    except FloraError as exc:
+        return _error(exc)
+    names = _metric_names(study)
+    rows = best_rows(study, names)
+    print(rows_to_csv(rows, names) if args.csv else format_table(rows, names), end="\n" if not args.csv else "")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None, make_executor: Callable[[int], Any] | None = None) -> int:
+    """Standalone entry (``python -m sweeps.cli sweep run SPEC``); ``make_executor(max_concurrency)``
+    replaces the executor choice (tests)."""
+    parser = argparse.ArgumentParser(prog="flora")
+    add_sweep_parser(parser.add_subparsers(dest="command", required=True))
+    parser.set_defaults(make_executor=make_executor)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,33 @@
+# The README's main job (`flora demo`): offline walker-walk, the five methods x a 2x2 LoRA rank/alpha grid
+# x preference budgets {50, 200}. Sized to finish in under 5 minutes on a 2-core laptop-class CPU after
+# install, bank and psi0 builds included (they are cached for every later trial and sweep).
+#
+# 40 grid points, 22 distinct computations: rank and alpha mean nothing to the three full-fine-tune
+# methods (finetune, surf, cotrain), so their duplicate grid points reuse the first result (tagged
+# flora.reused_from in MLflow) instead of running again. The sizes below are quickstart-small
+# (a 128-wide reward net, 10 epochs per round, SURF with mu = 1); see sweeps/budget.yaml and
+# sweeps/rank_ablation.yaml for the paper-sized defaults.
+name: quickstart
+description: Five methods x LoRA rank {4, 16} x alpha {8, 32} x budgets {50, 200} on walker-walk, offline tier
+mode: offline
+method: grid
+seed: 0
+metric: {name: pref_acc/target, goal: maximize}
+parameters:
+  method: {values: [flora, finetune, surf, flora+surf, cotrain]}
+  adapter.rank: {values: [4, 16]}
+  adapter.alpha: {values: [8, 32]}
+  query.budget: {values: [50, 200]}
+base:
+  env: {name: walker-walk}
+  bank: {steps: 5000}
+  psi0: {queries: 100}
+  reward: {hidden: 128, epochs: 10}
+  scheme: {surf_unlabelled_ratio: 2, surf_mu: 1.0}
+  query: {rounds: 5}
+  eval: {pairs: 500, epic_transitions: 256, epic_action_samples: 8}
+# Two trials side by side under Ray on a 2-CPU machine: each trial asks for 0.9 logical CPUs (its torch runs
+# single-threaded, resources.learner_threads = 1); the env worker only matters for the one-off bank build.
+resources: {learner_cpus: 0.6, cpus_per_env_worker: 0.1, oracle_cpus: 0.1, coordinator_cpus: 0.1}
+max_concurrency: 2
+max_retries: 1

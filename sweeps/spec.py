@@ -1,0 +1,413 @@
+"""Sweep specs: YAML -> a fully validated :class:`Sweep`, before anything is written (issue #5, item 1).
+
+The YAML is W&B-shaped and maps onto Optuna (orchestration.md §5.1)::
+
+    name: walker-rank            # = Optuna study name; MLflow experiment flora/<env>/<name>
+    mode: offline                # offline | online (online trials land with issue #6)
+    method: grid                 # sampler: tpe | gp | nsga2 | random | grid | bruteforce
+    seed: 0                      # sampler seed
+    metric: {name: pref_acc/target, goal: maximize}    # or metrics: [...] (>= 2 = Pareto)
+    parameters: {adapter.rank: {values: [2, 8, 16, 32]}}  # see sweeps/space.py
+    base: {query: {budget: 100}}  # a nested TrialConfig dict
+    seeds: 3                     # replicates per trial (list, or a count = seeds 0..n-1); objective = mean
+    run_cap: 20                  # COMPLETE (+PRUNED) trials to reach; grid/bruteforce default: the grid size
+    max_concurrency: 2           # trial runs (replicates) in flight
+    max_retries: 1               # re-runs of a failed or lost trial, with identical params
+    early_terminate: {type: median | hyperband, metric, min_iter, max_iter, eta, n_startup_trials}
+    resources: {...}             # -> TrialConfig.resources
+    storage: ${FLORA_OPTUNA_STORAGE:-sqlite:///.flora/optuna.db}
+    tracking_uri: sqlite:///mlflow.db
+
+Validation happens in two layers: a pydantic v2 schema (``extra="forbid"``) for shape and types, then
+semantic checks, including building a TrialConfig for the base and for each parameter's bounds and
+choices (so ``adapter.rankk`` or ``query.budget: {min: 0}`` fail with their dotted key). Every error
+is a :class:`~sweeps.space.SpecError` whose key is the spec path (``parameters.adapter.rank.values[1]``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import re
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal, Mapping
+
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
+
+from flora.errors import ConfigError
+from sweeps.space import Dimension, SpecError, grid_size, parse_space, resolve, searched
+
+SAMPLERS = ("tpe", "gp", "nsga2", "random", "grid", "bruteforce")
+# What a trial reports (flora.trial.final_metrics; the online tier: style.md §9 "Metric names").
+OFFLINE_METRICS = ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target", "epic/style", "retention",
+                   "trainable_params", "labels_used", "wall_s")
+ONLINE_METRICS = ("eval/original_return", "eval/style_return", "eval/success_rate")
+# Keys left out of the spec hash: changing them does not change what a trial computes, so a resumed
+# sweep may raise run_cap, move storage or change concurrency without --force.
+UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage", "tracking_uri")
+# --smoke: tiny sizes (the issue's probe trial); searched size parameters become these constants.
+SMOKE_SIZES = {"bank.steps": 3000, "psi0.queries": 50, "query.budget": 20, "query.rounds": 2, "eval.pairs": 100,
+               "eval.epic_transitions": 100}
+_COMBO_LIMIT = 512  # check every combination of bounds when there are at most this many
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class MetricModel(_Strict):
+    name: StrictStr
+    goal: Literal["minimize", "maximize"]
+
+
+class EarlyTerminateModel(_Strict):
+    type: Literal["median", "hyperband"]
+    # The per-round metric to prune on; default = the objective. Offline trials evaluate the objective only
+    # at the end, so pruning them needs a per-round metric such as reward/train_acc (with its goal).
+    metric: StrictStr | None = None
+    goal: Literal["minimize", "maximize"] | None = None  # of ``metric``; default = the objective's goal
+    min_iter: StrictInt | None = Field(None, ge=1)  # in steps = labels used
+    max_iter: StrictInt | None = Field(None, ge=1)
+    eta: StrictInt = Field(3, ge=2)
+    n_startup_trials: StrictInt = Field(5, ge=0)
+
+
+class SpecModel(_Strict):
+    name: StrictStr = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,99}$")
+    description: StrictStr = ""
+    mode: Literal["offline", "online"] = "offline"
+    method: Literal[SAMPLERS] = "tpe"  # type: ignore[valid-type]
+    seed: StrictInt = 0
+    metric: MetricModel | None = None
+    metrics: list[MetricModel] | None = Field(None, min_length=1)
+    parameters: dict[str, Any]
+    base: dict[str, Any] = Field(default_factory=dict)
+    seeds: Any = None  # list[int] or a count; checked by hand for a clearer message
+    run_cap: StrictInt | None = Field(None, ge=1)
+    max_concurrency: StrictInt = Field(1, ge=1)
+    max_retries: StrictInt = Field(1, ge=0)
+    early_terminate: EarlyTerminateModel | None = None
+    resources: dict[str, Any] | None = None
+    storage: StrictStr | None = None
+    tracking_uri: StrictStr | None = None
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated spec. ``seeds`` holds the replicate seeds; ``(None,)`` = the config's own seed."""
+
+    name: str
+    description: str
+    mode: str
+    method: str
+    seed: int
+    objectives: tuple[tuple[str, str], ...]  # (metric name, goal)
+    dims: tuple[Dimension, ...]
+    base: dict
+    seeds: tuple
+    run_cap: int
+    max_concurrency: int
+    max_retries: int
+    early_terminate: EarlyTerminateModel | None
+    storage: str | None
+    tracking_uri: str | None
+    raw: dict = field(compare=False)
+
+    @property
+    def directions(self) -> list[str]:
+        return [g for _, g in self.objectives]
+
+    @property
+    def metric_names(self) -> list[str]:
+        return [n for n, _ in self.objectives]
+
+    @property
+    def multi_objective(self) -> bool:
+        return len(self.objectives) > 1
+
+    @property
+    def sha(self) -> str:
+        """Hash of everything that changes what trials compute (not UNHASHED keys)."""
+        body = {
+            "name": self.name, "mode": self.mode, "method": self.method, "seed": self.seed,
+            "objectives": self.objectives, "base": self.base, "seeds": self.seeds,
+            "dims": [(d.name, d.kind, d.value, d.choices, d.low, d.high, d.step, d.log) for d in self.dims],
+            "early_terminate": self.early_terminate.model_dump() if self.early_terminate else None,
+        }
+        return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+    def env_label(self) -> str:
+        """The <env> of the MLflow experiment flora/<env>/<name> (orchestration.md §5.2)."""
+        from flora.envs import registry
+
+        if any(d.name == "env.name" and d.searched for d in self.dims):
+            return "multi"
+        name = {d.name: d.value for d in self.dims if not d.searched}.get("env.name") or \
+            self.base.get("env", {}).get("name", "walker-walk")
+        return registry.spec(str(name)).name
+
+    def check_runnable(self) -> None:
+        """Raise for specs that validate but cannot run yet."""
+        if self.mode == "online":
+            raise SpecError("mode", "online trials are not available yet (issue #6)")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Loading
+
+def load_spec(path: str | Path) -> Sweep:
+    """Read and validate a YAML spec file. Raises SpecError (exit code 2 at the CLI)."""
+    import yaml
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise SpecError("", f"cannot read spec {p}: {exc.strerror or exc}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise SpecError("", f"{p} is not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    return parse_spec(data)
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _schema_errors(exc: ValidationError) -> SpecError:
+    lines = []
+    for err in exc.errors():
+        key = _loc(err["loc"])
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif err["type"] == "missing":
+            msg = "required key is missing"
+        elif err["type"] == "string_pattern_mismatch" and key == "name":
+            msg = (f"{err['input']!r}: use letters, digits and . _ + - (it names the Optuna study and the MLflow "
+                   "experiment), starting with a letter or digit, at most 100 characters")
+        else:
+            msg = err["msg"]
+        lines.append((key, msg))
+    key, msg = lines[0]
+    more = "".join(f"\n  {k}: {m}" for k, m in lines[1:])
+    return SpecError(key, msg + more)
+
+
+_ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
+
+
+def expand_env(value: str | None, key: str) -> str | None:
+    """``${VAR}`` / ``${VAR:-default}`` (orchestration.md §5.1). An unset VAR without default is an error."""
+    if value is None:
+        return None
+
+    def sub(m: re.Match) -> str:
+        v = os.environ.get(m.group(1))
+        if v:
+            return v
+        if m.group(2) is None:
+            raise SpecError(key, f"environment variable {m.group(1)} is not set and has no default")
+        return m.group(2)
+
+    return _ENV.sub(sub, value) or None
+
+
+def parse_spec(data: Any) -> Sweep:
+    """Validate a spec dict (parsed YAML). Raises SpecError naming the key path."""
+    if not isinstance(data, Mapping):
+        raise SpecError("", f"a sweep spec is a mapping at the top level, got {type(data).__name__}")
+    try:
+        m = SpecModel.model_validate(data)
+    except ValidationError as exc:
+        raise _schema_errors(exc) from None
+
+    # objectives
+    if (m.metric is None) == (m.metrics is None):
+        raise SpecError("metric", "give exactly one of metric (single objective) or metrics (a list, Pareto)")
+    items = [("metric", m.metric)] if m.metric else [(f"metrics[{i}]", x) for i, x in enumerate(m.metrics)]
+    known = OFFLINE_METRICS if m.mode == "offline" else ONLINE_METRICS
+    objectives = []
+    for path, x in items:
+        name = x.name.removeprefix("final/")
+        if name not in known:
+            raise SpecError(f"{path}.name", f"{x.name!r} is not a metric {m.mode} trials report; choose from {list(known)}")
+        if name in [n for n, _ in objectives]:
+            raise SpecError(f"{path}.name", f"{name!r} is listed twice")
+        objectives.append((name, x.goal))
+    if m.early_terminate is not None and len(objectives) > 1:
+        raise SpecError("early_terminate", "pruning is single-objective only (Optuna's Trial.report raises for "
+                                           "multi-objective studies); remove it or use one metric")
+    et = m.early_terminate
+    if et is not None and m.mode == "offline" and (et.metric or objectives[0][0]) in OFFLINE_METRICS:
+        # flora.trial evaluates these once, after the last round; per round it logs the learner's metrics.
+        raise SpecError("early_terminate.metric", f"offline trials report {et.metric or objectives[0][0]!r} only at the "
+                                                  "end, so nothing could be pruned; name a per-round metric, e.g. "
+                                                  "metric: reward/train_acc, goal: maximize")
+    if et is not None and et.min_iter and et.max_iter and et.max_iter <= et.min_iter:
+        raise SpecError("early_terminate.max_iter", f"must be > min_iter ({et.min_iter}), got {et.max_iter}")
+
+    dims = parse_space(m.parameters)
+    if not searched(dims):
+        raise SpecError("parameters", "needs at least one searched parameter (values, or a distribution)")
+    names = {d.name for d in dims}
+
+    # replicates
+    seeds: tuple
+    if m.seeds is None:
+        seeds = (None,)
+    else:
+        if "seed" in names:
+            raise SpecError("seeds", "conflicts with the searched parameter 'seed'; use one or the other")
+        if isinstance(m.seeds, bool) or not isinstance(m.seeds, (int, list)):
+            raise SpecError("seeds", f"expected a list of seeds or a count, got {m.seeds!r}")
+        if isinstance(m.seeds, int):
+            if m.seeds < 1:
+                raise SpecError("seeds", f"a count must be >= 1, got {m.seeds}")
+            seeds = tuple(range(m.seeds))
+        else:
+            if not m.seeds:
+                raise SpecError("seeds", "the list is empty")
+            for i, s in enumerate(m.seeds):
+                if isinstance(s, bool) or not isinstance(s, int):
+                    raise SpecError(f"seeds[{i}]", f"expected an integer seed, got {s!r}")
+                if s in m.seeds[:i]:
+                    raise SpecError(f"seeds[{i}]", f"duplicate seed {s}")
+            seeds = tuple(m.seeds)
+
+    base = dict(m.base)
+    if m.resources is not None:
+        base["resources"] = {**base.get("resources", {}), **m.resources}
+
+    # run_cap against the grid
+    size = grid_size(dims)
+    run_cap = m.run_cap
+    if m.method in ("grid", "bruteforce"):
+        if size is None:
+            cont = next(d for d in searched(dims) if d.grid_values() is None)
+            raise SpecError(f"parameters.{cont.name}", f"method {m.method} needs finite values; use values, "
+                                                       "int_uniform or q_uniform (this one is continuous)")
+        run_cap = run_cap or size
+        if run_cap > size:
+            raise SpecError("run_cap", f"{run_cap} exceeds the {m.method} size {size}; lower it or add values")
+    elif run_cap is None:
+        raise SpecError("run_cap", f"required for method {m.method} (only grid/bruteforce default to the grid size)")
+
+    sweep = Sweep(m.name, m.description, m.mode, m.method, m.seed, tuple(objectives), tuple(dims), base, seeds,
+                  run_cap, m.max_concurrency, m.max_retries, et, expand_env(m.storage, "storage"),
+                  expand_env(m.tracking_uri, "tracking_uri"), dict(data))
+    check_trial_configs(sweep, from_resources=m.resources is not None)
+    return sweep
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# TrialConfig checks: the base, then every bound/choice, then (when few) every combination of bounds
+
+def _build(base: Mapping, dims, params: Mapping, seed) -> None:
+    from flora.config import trial_config
+
+    trial_config(resolve(base, list(dims), params, seed))
+
+
+def check_trial_configs(sweep: Sweep, from_resources: bool = False) -> None:
+    """Raise SpecError if the base or any parameter bound yields an invalid TrialConfig."""
+    seed = sweep.seeds[0]
+    consts = [d for d in sweep.dims if not d.searched]
+    srch = searched(list(sweep.dims))
+    try:
+        _build(sweep.base, [], {}, seed)
+    except ConfigError as exc:
+        section = "resources" if from_resources and exc.key.startswith("resources.") else "base"
+        raise SpecError(f"{section}.{exc.key}", str(exc).removeprefix(f"{exc.key}: ")) from None
+    for d in consts + srch:  # each definition alone, the others at their base values
+        _check_key(d.name, _dim_path(sweep, d))
+        for suffix, value in d.probes():
+            params = {} if not d.searched else {d.name: value}
+            try:
+                _build(sweep.base, consts if d.searched else [d], params, seed)
+            except ConfigError as exc:
+                path = _dim_path(sweep, d)
+                raise SpecError(f"{path}.{suffix}", _why(exc, d.name, value)) from None
+    probes = [list(d.probes()) for d in srch]
+    if len(srch) >= 2 and _count(probes) <= _COMBO_LIMIT:
+        for combo in itertools.product(*probes):
+            params = {d.name: v for d, (_, v) in zip(srch, combo)}
+            try:
+                _build(sweep.base, consts, params, seed)
+            except ConfigError as exc:
+                culprit = next((d for d in srch if d.name == exc.key), srch[0])
+                raise SpecError(_dim_path(sweep, culprit), f"the combination {params} is invalid: {exc}") from None
+
+
+def _check_key(dotted: str, path: str) -> None:
+    """``dotted`` must name a TrialConfig leaf field (not a section, not a typo)."""
+    import dataclasses
+    import typing
+
+    from flora.config import TrialConfig
+
+    cls: Any = TrialConfig
+    parts = dotted.split(".")
+    for i, part in enumerate(parts):
+        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+            raise SpecError(path, f"{'.'.join(parts[:i])} is not a config section, so {dotted!r} does not exist")
+        hints = typing.get_type_hints(cls)
+        if part not in hints:
+            where = ".".join(parts[:i]) or "the top level"
+            raise SpecError(path, f"{dotted!r} is not a TrialConfig key: {where} has {sorted(hints)}")
+        cls = hints[part]
+    if dataclasses.is_dataclass(cls):
+        raise SpecError(path, f"{dotted!r} is a config section; sweep one of its keys, e.g. {dotted}.<key>")
+
+
+def _count(probes: list[list]) -> int:
+    n = 1
+    for p in probes:
+        n *= len(p)
+    return n
+
+
+def _dim_path(sweep: Sweep, d: Dimension) -> str:
+    """The spec path the user wrote for ``d`` (dotted, or nested)."""
+    from sweeps.space import flatten_parameters
+
+    return flatten_parameters(sweep.raw["parameters"])[d.name][0]
+
+
+def _why(exc: ConfigError, name: str, value: Any) -> str:
+    if exc.key == name:
+        return str(exc)
+    return f"with {name}={value!r}, {exc}"
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# --smoke
+
+def smoke(sweep: Sweep) -> Sweep:
+    """The same sweep shrunk to 2 tiny trials (issue #5, item 5): study ``<name>-smoke``, one seed,
+    run_cap 2, tiny bank/ψ0/budget/eval sizes; searched size parameters become those constants."""
+    dims = []
+    for d in sweep.dims:
+        if d.name in SMOKE_SIZES:
+            dims.append(Dimension(d.name, "constant", value=SMOKE_SIZES[d.name], where={"value": "value"}))
+        else:
+            dims.append(d)
+    if not searched(dims):  # keep something to sample: the first searched dimension, as it was
+        first = next(d for d in sweep.dims if d.searched)
+        dims = [first if d.name == first.name else d for d in dims]
+    base = resolve(sweep.base, [], {k: v for k, v in SMOKE_SIZES.items() if k not in {d.name for d in dims if d.searched}})
+    raw = {**sweep.raw, "name": f"{sweep.name}-smoke"}
+    out = replace(sweep, name=f"{sweep.name}-smoke", dims=tuple(dims), base=base, seeds=sweep.seeds[:1],
+                  run_cap=2, max_concurrency=min(sweep.max_concurrency, 2), raw=raw)
+    if sweep.method in ("grid", "bruteforce"):
+        out = replace(out, run_cap=min(2, grid_size(list(dims)) or 2))
+    check_trial_configs(out)
+    return out

@@ -1,0 +1,6 @@
+# expect: parameters.adapter.rank.values[1]
+name: bad
+metric: {name: pref_acc/target, goal: maximize}
+run_cap: 2
+parameters:
+  adapter.rank: {values: [2, 0, 8]}

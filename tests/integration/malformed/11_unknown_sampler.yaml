@@ -1,0 +1,7 @@
+# expect: method
+name: bad
+method: cmaes
+metric: {name: pref_acc/target, goal: maximize}
+run_cap: 2
+parameters:
+  adapter.rank: {values: [2, 8]}

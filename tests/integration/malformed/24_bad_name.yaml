@@ -1,0 +1,6 @@
+# expect: name
+name: "my sweep/with slashes"
+metric: {name: pref_acc/target, goal: maximize}
+run_cap: 2
+parameters:
+  adapter.rank: {values: [2, 8]}

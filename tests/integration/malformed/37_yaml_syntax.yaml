@@ -1,0 +1,5 @@
+# expect: not valid YAML
+name: bad
+metric: {name: pref_acc/target, goal: maximize}
+run_cap: 2
+parameters: {adapter.rank: {values: [2, 8]

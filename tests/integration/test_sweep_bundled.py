@@ -1,0 +1,94 @@
+"""Every bundled spec (sweeps/*.yaml) runs with ``--smoke --inline`` (issue #5, item 5; style.md §10 rule 10).
+
+``--smoke`` shrinks a spec to 2 tiny trials of flora's real offline trial. The online spec
+(paper_table.yaml, ``mode: online``) is asserted to stop with the clear not-yet-available error
+(issue #6), creating nothing. The MLflow layout of one smoke run is checked in detail (orchestration.md §5.2).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+optuna = pytest.importorskip("optuna")
+pytest.importorskip("mlflow")
+
+from mlflow import MlflowClient  # noqa: E402
+from optuna.trial import TrialState  # noqa: E402
+
+from sweeps.cli import main  # noqa: E402
+from sweeps.resume import make_storage  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+BUNDLED = sorted((ROOT / "sweeps").glob("*.yaml"))
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One bank/ψ0 cache for every sweep test module of the session (the tiny configs share entries)."""
+    path = tmp_path_factory.getbasetemp() / "flora-sweep-cache"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def mlflow_template(tmp_path_factory):
+    path = tmp_path_factory.mktemp("mlflow") / "template.db"
+    MlflowClient(f"sqlite:///{path}").search_experiments()
+    return path
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("FLORA_CACHE", str(cache))
+    spec = yaml.safe_load(path.read_text())
+    args = ["sweep", "run", str(path), "--smoke", "--inline", "--storage", f"sqlite:///{tmp_path}/optuna.db",
+            "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
+    if spec.get("mode") == "online":
+        assert main(args) == 2
+        assert "mode: online trials are not available yet (issue #6)" in capsys.readouterr().err
+        assert not list(tmp_path.iterdir())
+        return
+    shutil.copy(mlflow_template, tmp_path / "mlflow.db")
+    assert main(args) == 0, capsys.readouterr().err[-3000:]
+    out = capsys.readouterr().out
+    assert f"mlflow ui --backend-store-uri sqlite:///{tmp_path}/mlflow.db" in out
+    assert f"optuna-dashboard sqlite:///{tmp_path}/optuna.db" in out
+    name = f"{spec['name']}-smoke"
+    study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
+    assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
+    _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec)
+
+
+def _check_layout(client: MlflowClient, name: str, study, spec: dict) -> None:
+    exp = client.get_experiment_by_name(f"flora/walker-walk/{name}")
+    assert exp is not None
+    (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
+    assert parent.info.run_name == f"sweep:{name}" and parent.info.status == "FINISHED"
+    tags = parent.data.tags
+    assert tags["optuna.study_name"] == name and tags["flora.spec_sha"] == study.user_attrs["flora.spec_sha"]
+    assert tags["flora.directions"] == ",".join(d.name.lower() for d in study.directions)
+    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id)}
+    mo = len(study.directions) > 1
+    assert {"sweep.yaml", "pareto.csv" if mo else "best.csv"} <= artifacts
+    if mo:
+        assert client.get_metric_history(parent.info.run_id, "sweep/hypervolume")
+    children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
+    assert len(children) == 2
+    for run in children:
+        t = study.trials[int(run.data.tags["optuna.trial_number"])]
+        assert run.info.run_id == t.user_attrs["mlflow_run_id"] and run.info.status == "FINISHED"
+        assert run.info.run_name.startswith(f"t{t.number:04d}-")
+        for key in ("method", "adapter", "scheme", "budget", "env", "seed", "flora.pareto", "flora.state"):
+            assert key in run.data.tags, key
+        assert run.data.tags["flora.state"] == "COMPLETE"
+        assert run.data.params["query.budget"] == "20" and "adapter.rank" in run.data.params
+        for metric in study.metric_names:
+            assert run.data.metrics[f"final/{metric}"] == pytest.approx(
+                t.values[study.metric_names.index(metric)])
+        history = client.get_metric_history(run.info.run_id, "pref/labels_used")
+        assert [m.step for m in history] == [int(m.value) for m in history] == [10, 20], "step = labels used"

@@ -1,0 +1,107 @@
+"""Sweep spec validation (issue #5, items 1 and 6): the malformed corpus and the bundled specs.
+
+Every file in ``malformed/`` starts with ``# expect: <key path substring>``. ``flora sweep run`` on it
+must exit 2, name that key, and create nothing: no Optuna database (so no study and no trial) and no
+MLflow database (so no run). No trial runs in this module.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sweeps.cli import main
+from sweeps.space import SpecError
+from sweeps.spec import load_spec, parse_spec, smoke
+
+ROOT = Path(__file__).resolve().parents[2]
+MALFORMED = sorted((Path(__file__).parent / "malformed").glob("*.yaml"))
+BUNDLED = sorted((ROOT / "sweeps").glob("*.yaml"))
+
+
+def _expect(path: Path) -> str:
+    first = path.read_text().splitlines()[0]
+    assert first.startswith("# expect: "), f"{path.name}: first line must be '# expect: <key>'"
+    return first[len("# expect: "):].strip()
+
+
+def test_corpus_is_large_enough():
+    assert len(MALFORMED) >= 20
+
+
+@pytest.mark.parametrize("path", MALFORMED, ids=[p.stem for p in MALFORMED])
+def test_malformed_spec_exits_2_naming_the_key_and_writes_nothing(path, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the MLflow/Optuna defaults would land here
+    monkeypatch.delenv("FLORA_OPTUNA_STORAGE", raising=False)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    optuna_db, mlflow_db = tmp_path / "optuna.db", tmp_path / "mlflow.db"
+    rc = main(["sweep", "run", str(path), "--inline", "--storage", f"sqlite:///{optuna_db}",
+               "--tracking-uri", f"sqlite:///{mlflow_db}"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert _expect(path) in err, err
+    assert "Traceback" not in err
+    assert not optuna_db.exists() and not mlflow_db.exists()
+    assert sorted(os.listdir(tmp_path)) == [], "nothing may be written before the spec is valid"
+
+
+def test_malformed_spec_exit_code_from_a_real_process(tmp_path):
+    """The same through a process: exit status 2 and a one-line message on stderr."""
+    path = MALFORMED[0]
+    proc = subprocess.run([sys.executable, "-m", "sweeps.cli", "sweep", "run", str(path), "--inline",
+                           "--storage", f"sqlite:///{tmp_path}/o.db", "--tracking-uri", f"sqlite:///{tmp_path}/m.db"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert _expect(path) in proc.stderr and proc.stderr.startswith("flora: error:")
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
+def test_bundled_specs_validate_and_shrink(path):
+    sweep = load_spec(path)
+    tiny = smoke(sweep)
+    assert tiny.run_cap == 2 and tiny.name == f"{sweep.name}-smoke" and len(tiny.seeds) == 1
+    assert sweep.run_cap >= 2
+
+
+def test_two_vocabularies_map_to_the_same_distributions():
+    common = {"name": "x", "metric": {"name": "pref_acc/target", "goal": "maximize"}, "run_cap": 2}
+    wandb = parse_spec({**common, "parameters": {
+        "adapter.rank": {"values": [2, 8]},
+        "adapter.alpha": {"distribution": "log_uniform_values", "min": 1, "max": 64},
+        "query.budget": {"distribution": "q_uniform", "min": 25, "max": 200, "q": 25}}})
+    optuna_form = parse_spec({**common, "parameters": {"adapter": {
+        "rank": {"type": "categorical", "choices": [2, 8]},
+        "alpha": {"type": "float", "low": 1.0, "high": 64.0, "log": True}},
+        "query": {"parameters": {"budget": {"type": "int", "low": 25, "high": 200, "step": 25}}}}})
+    dists = lambda s: {d.name: d.distribution() for d in s.dims}  # noqa: E731
+    assert dists(wandb) == dists(optuna_form)
+
+
+def test_spec_hash_ignores_operational_keys_only():
+    spec = {"name": "x", "metric": {"name": "pref_acc/target", "goal": "maximize"}, "run_cap": 2,
+            "parameters": {"adapter.rank": {"values": [2, 8]}}}
+    a = parse_spec(spec)
+    assert parse_spec({**spec, "run_cap": 9, "max_concurrency": 4, "description": "more"}).sha == a.sha
+    assert parse_spec({**spec, "parameters": {"adapter.rank": {"values": [2, 16]}}}).sha != a.sha
+
+
+def test_online_spec_validates_but_is_refused_at_run_time(tmp_path, capsys, monkeypatch):
+    """Online trials land with issue #6: a clear error, exit 2, nothing written."""
+    monkeypatch.chdir(tmp_path)
+    rc = main(["sweep", "run", str(ROOT / "sweeps" / "paper_table.yaml"), "--smoke", "--inline",
+               "--storage", f"sqlite:///{tmp_path}/o.db", "--tracking-uri", f"sqlite:///{tmp_path}/m.db"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "mode: online trials are not available yet (issue #6)" in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_errors_carry_the_key_path():
+    with pytest.raises(SpecError) as info:
+        parse_spec({"name": "x", "metric": {"name": "pref_acc/target", "goal": "maximize"}, "run_cap": 2,
+                    "parameters": {"adapter.rank": {"values": [4, -1]}}})
+    assert info.value.key == "parameters.adapter.rank.values[1]"
