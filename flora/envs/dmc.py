@@ -77,12 +77,8 @@ class DMCEnv(FloraEnv):
         """One control step. See :class:`~flora.envs.base.FloraEnv` for the return values."""
         if self._needs_reset:
             self._check_running()
-        # Inlined map_action / _flatten: this method is the hot loop of bank collection.
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self._act_shape:
-            raise ValueError(f"{self.task.name}: action has shape {a.shape}, expected {self._act_shape}")
-        if not self._identity:
-            a = self._centre + self._half * a
+        # _flatten is inlined: this method is the hot loop of bank collection.
+        a = self.map_action(action)
         time_step = self.suite_env.step(a)
         obs = np.empty(self.task.obs_dim, np.float32)
         for sl, value in zip(self._slices, time_step.observation.values()):

@@ -61,11 +61,7 @@ class MetaWorldEnv(FloraEnv):
         """One control step (``frame_skip`` physics steps). See :class:`~flora.envs.base.FloraEnv`."""
         if self._needs_reset:
             self._check_running()
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != self._act_shape:
-            raise ValueError(f"{self.task.name}: action has shape {a.shape}, expected {self._act_shape}")
-        if not self._identity:
-            a = self._centre + self._half * a
+        a = self.map_action(action)
         obs, reward, _terminated, _truncated, mw_info = self.mw_env.step(a)
         self.t += 1
         truncated = self.t >= self._len  # metaworld's own flag fires on the same step (max_path_length)
