@@ -113,7 +113,9 @@ class RewardEnsemble(nn.Module):
         with torch.inference_mode():
             plans = [self._fast_plan(m, dtype) for m in self.members]
             for s in range(0, x.shape[0], chunk):
-                xb = torch.from_numpy(x[s:s + chunk])
+                part = x[s:s + chunk]
+                # Banks hand out read-only arrays; torch warns on those even though inference never writes.
+                xb = torch.from_numpy(part if part.flags.writeable else part.copy())
                 acc = torch.zeros(xb.shape[0], dtype=torch.float32)
                 for member, plan in zip(self.members, plans):
                     if plan is None:
