@@ -89,3 +89,22 @@ def wait_outcome():
 @pytest.fixture
 def live_flora_pgs():
     return _live_flora_pgs
+
+
+# ---------------------------------------------------------------------------- sweep tests (shared fixtures)
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    """One bank/ψ0 cache for every sweep test module of the session (the tiny configs share entries)."""
+    path = tmp_path_factory.getbasetemp() / "flora-sweep-cache"
+    path.mkdir(exist_ok=True)
+    return path
+
+
+@pytest.fixture(scope="module")
+def mlflow_template(tmp_path_factory):
+    """One migrated MLflow sqlite file, copied per test (creating one costs seconds)."""
+    from mlflow import MlflowClient
+
+    path = tmp_path_factory.mktemp("mlflow") / "template.db"
+    MlflowClient(f"sqlite:///{path}").search_experiments()
+    return path

@@ -26,21 +26,6 @@ ROOT = Path(__file__).resolve().parents[2]
 BUNDLED = sorted((ROOT / "sweeps").glob("*.yaml"))
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One bank/ψ0 cache for every sweep test module of the session (the tiny configs share entries)."""
-    path = tmp_path_factory.getbasetemp() / "flora-sweep-cache"
-    path.mkdir(exist_ok=True)
-    return path
-
-
-@pytest.fixture(scope="module")
-def mlflow_template(tmp_path_factory):
-    path = tmp_path_factory.mktemp("mlflow") / "template.db"
-    MlflowClient(f"sqlite:///{path}").search_experiments()
-    return path
-
-
 @pytest.mark.parametrize("path", BUNDLED, ids=[p.stem for p in BUNDLED])
 def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)

@@ -53,14 +53,6 @@ def stub_trial(config: dict, sink=None) -> dict:
             "labels_used": used, "wall_s": 0.0, "rounds": [], "alpha_dial": []}
 
 
-@pytest.fixture(scope="module")
-def mlflow_template(tmp_path_factory):
-    """One migrated MLflow sqlite file, copied per test (creating one costs seconds)."""
-    path = tmp_path_factory.mktemp("mlflow") / "template.db"
-    MlflowClient(f"sqlite:///{path}").search_experiments()
-    return path
-
-
 @pytest.fixture
 def stores(tmp_path, mlflow_template, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -38,21 +38,6 @@ TINY = {"bank": {"steps": 3000}, "psi0": {"queries": 50}, "query": {"budget": 20
         "eval": {"pairs": 100, "epic_transitions": 100}}
 
 
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory):
-    """One bank/ψ0 cache for every sweep test module of the session (the tiny configs share entries)."""
-    path = tmp_path_factory.getbasetemp() / "flora-sweep-cache"
-    path.mkdir(exist_ok=True)
-    return path
-
-
-@pytest.fixture(scope="module")
-def mlflow_template(tmp_path_factory):
-    path = tmp_path_factory.mktemp("mlflow") / "template.db"
-    MlflowClient(f"sqlite:///{path}").search_experiments()
-    return path
-
-
 @pytest.fixture
 def env(tmp_path, cache, mlflow_template, monkeypatch):
     monkeypatch.chdir(tmp_path)
