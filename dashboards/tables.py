@@ -257,18 +257,25 @@ def _present(trials: Sequence[Any], columns: Sequence[tuple[str, str]]) -> list[
     return [(k, label) for k, label in columns if any(t.stat(k).ok for t in trials)]
 
 
+def _cell_rows(trials: Sequence[Any], objective: tuple[str, str]):
+    """(trial, row) per method x task x budget cell, in table order: the cell's best trial by the objective
+    and the identifying columns every per-cell table starts with."""
+    chosen = best_per(trials, cell_key, objective)
+    for key in sorted(chosen, key=_row_order):
+        t = chosen[key]
+        yield t, {"task": t.env, "budget": t.budget, "method": t.method, "config": t.config_label(),
+                  "trial": f"#{t.number}"}
+
+
 def table_one(trials: Sequence[Any], objective: tuple[str, str]) -> Table | None:
     """Table I: method × task × budget, original and style results (offline accuracies and retention,
     online returns), the chosen config per cell. None when no trial has any of these metrics."""
     metrics = _present(trials, OFFLINE_COLUMNS) + _present(trials, ONLINE_COLUMNS)
     if not metrics:
         return None
-    chosen = best_per(trials, cell_key, objective)
     rows = []
-    for key in sorted(chosen, key=_row_order):
-        t = chosen[key]
-        row = {"task": t.env, "budget": t.budget, "method": t.method, "config": t.config_label(),
-               "trial": f"#{t.number}", "seeds": max(t.stat(m).n for m, _ in metrics)}
+    for t, row in _cell_rows(trials, objective):
+        row["seeds"] = max(t.stat(m).n for m, _ in metrics)
         row.update({m: t.stat(m) for m, _ in metrics})
         rows.append(row)
     cols = [Column("task", "task"), Column("budget", "budget"), Column("method", "method"),
@@ -285,12 +292,8 @@ def epic_table(trials: Sequence[Any], objective: tuple[str, str]) -> Table | Non
     kinds = [k for k in EPIC_KINDS if any(t.stat(f"epic/{k}").ok for t in trials)]
     if not kinds:
         return None
-    chosen = best_per(trials, cell_key, objective)
     rows = []
-    for key in sorted(chosen, key=_row_order):
-        t = chosen[key]
-        row = {"task": t.env, "budget": t.budget, "method": t.method, "config": t.config_label(),
-               "trial": f"#{t.number}"}
+    for t, row in _cell_rows(trials, objective):
         for k in kinds:
             row[f"psi0/{k}"] = t.stat(f"epic/{k}", psi0=True)
             row[f"adapted/{k}"] = t.stat(f"epic/{k}")
