@@ -116,6 +116,21 @@ def draw_budget(trials, objective, out: Path, keys: Sequence[str], name: str, ti
     return [Figure("curves", path, title, caption)]
 
 
+def _seed_curve(t, key: str):
+    """(steps, mean, s.e.) over the seeds' ``curve`` records that all have ``key`` at a step, else None."""
+    curves = [r["curve"] for r in (t.results or []) if r.get("curve")]
+    if not curves:
+        return None
+    per_seed = [{c["step"]: c[key] for c in cv if key in c} for cv in curves]
+    steps = sorted(set.intersection(*(set(p) for p in per_seed)))
+    if not steps:
+        return None
+    vals = np.array([[p[s] for s in steps] for p in per_seed], dtype=float)
+    n = len(per_seed)
+    se = vals.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.zeros(len(steps))
+    return np.array(steps), vals.mean(0), se
+
+
 def draw_online(trials, objective, out: Path) -> list[Figure] | str:
     """Online tier (issue #6): eval returns vs env steps, from the runs' metric histories (seed means)."""
     keys = [k for k in ONLINE_METRICS if any(t.histories.get(k) for t in trials)]
@@ -130,17 +145,25 @@ def draw_online(trials, objective, out: Path) -> list[Figure] | str:
         for c, key in enumerate(keys):
             ax = axes[r][c]
             for (e, m, b), t in sorted(cells.items(), key=lambda kv: (method_key(kv[0][1]), kv[0][2] or 0)):
-                hist = t.histories.get(key) if e == env else None
-                if hist:
-                    ax.plot([s for s, _ in hist], [v for _, v in hist], color=color(m), label=f"{m} b{b}",
-                            linestyle=("-", "--", ":", "-.")[budgets.index(b or 0) % 4])
+                if e != env:
+                    continue
+                style = dict(color=color(m), label=f"{m} b{b}", linestyle=("-", "--", ":", "-.")[budgets.index(b or 0) % 4])
+                band = _seed_curve(t, key)
+                if band is not None:  # per-seed curves from the result artifacts: mean ± s.e.
+                    steps, mean, se = band
+                    ax.plot(steps, mean, **style)
+                    ax.fill_between(steps, mean - se, mean + se, color=color(m), alpha=0.15, linewidth=0)
+                elif t.histories.get(key):  # no artifacts: the seed means the sweep logged per step
+                    hist = t.histories[key]
+                    ax.plot([s for s, _ in hist], [v for _, v in hist], **style)
             ax.set_title(f"{env}: {key}", fontsize=10)
             ax.set_xlabel("env steps")
             ax.grid(alpha=0.3)
         axes[r][0].legend(fontsize=8)
     path = _save(fig, out / "online_returns.png")
-    caption = ("Evaluation returns of the policy trained on the adapted reward vs environment steps "
-               "(mean over seeds, as logged per step). One line per method and budget.")
+    caption = ("Evaluation returns (deterministic policy, separate eval env) of SAC trained on the adapted reward "
+               "vs environment steps: mean ± s.e. over seeds (band) from each seed's curve; paper Figs. 4 and 8. "
+               "One line per method and budget.")
     return [Figure("curves", path, "Online returns vs env steps", caption)]
 
 

@@ -28,6 +28,22 @@ def _write_json_atomic(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
+def _build_dir(out: Path, build: Any) -> Any:
+    """``build(tmp)`` fills a sibling temp dir, which then replaces the (empty or missing) ``out``:
+    a crash or a bad input leaves nothing half-written at ``out``. Returns what ``build`` returned."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        value = build(tmp)
+        if out.exists():
+            out.rmdir()
+        os.rename(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return value
+
+
 def _parse_sets(items: Sequence[str]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in items or ():
@@ -62,6 +78,10 @@ def cmd_reward_score(args: argparse.Namespace) -> int:
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:
+    if args.online:
+        return _pretrain_online(args)
+    if not args.bank:
+        raise ConfigError("--bank", "required (or --online to pretrain ψ0 with PEBBLE on a live env)")
     from flora.config import trial_config
     from flora.preferences.bank import SegmentBank
     from flora.trial import TrialCoordinator
@@ -75,17 +95,31 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         raise ConfigError("--out", f"{out} exists and is not empty")
     coord = TrialCoordinator(cfg, progress=True)
     _, train, _ = coord.load_bank()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        coord._pretrain(train, tmp)
-        if out.exists():
-            out.rmdir()
-        os.rename(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    _build_dir(out, lambda tmp: coord._pretrain(train, tmp))
     print(f"psi0 written to {out} ({args.queries} original-reward queries, D_orig stored alongside)")
+    return 0
+
+
+def _pretrain_online(args: argparse.Namespace) -> int:
+    from flora.online.cli import online_config
+    from flora.online.pretrain import pretrain_online
+
+    if not args.env and not args.config:
+        raise ConfigError("--env", "required with --online (or give --config)")
+    extra = {"psi0.queries": args.queries, "bank.seed": args.seed}
+    if args.env:
+        extra["env.name"] = args.env
+    if args.steps is not None:
+        extra["psi0.online_steps"] = args.steps
+    cfg = online_config(args.config, args.set, extra)
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError("--out", f"{out} exists and is not empty")
+    result = _build_dir(out, lambda tmp: pretrain_online(cfg, tmp, progress=True))
+    m = result["metrics"]
+    print(f"psi0 written to {out}: PEBBLE on {cfg.env.name}, {result['env_steps']} steps, {result['labels_used']} "
+          f"original-reward labels (D_orig), eval/original_return {m.get('eval/original_return', float('nan')):.1f}; "
+          f"bank.npz holds the replay buffer's complete episodes")
     return 0
 
 
@@ -167,8 +201,14 @@ def build_parser() -> argparse.ArgumentParser:
     bc.add_argument("--out", required=True)
     bc.set_defaults(func=cmd_bank_collect)
 
-    pt = sub.add_parser("pretrain", help="pretrain ψ0 on original-reward preferences from a bank")
-    pt.add_argument("--bank", required=True)
+    pt = sub.add_parser("pretrain", help="pretrain ψ0 on original-reward preferences: from a bank, or --online "
+                                         "with PEBBLE on a live env")
+    pt.add_argument("--bank", help="a segment bank (offline pretraining)")
+    pt.add_argument("--online", action="store_true", help="run PEBBLE on --env instead (issue #6)")
+    pt.add_argument("--env", help="with --online: the task")
+    pt.add_argument("--steps", type=int, help="with --online: env steps (default psi0.online_steps)")
+    pt.add_argument("--config", help="with --online: a YAML TrialConfig for agent/online settings")
+    pt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="with --online: any TrialConfig field")
     pt.add_argument("--queries", type=int, default=500)
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--out", required=True)
@@ -204,6 +244,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--smoke", action="store_true", help="2 tiny trials")
     demo.set_defaults(func=cmd_demo)
 
+    from flora.online.cli import add_train_parser
+
+    add_train_parser(sub)
     try:
         from sweeps.cli import add_sweep_parser
     except ImportError:
@@ -216,6 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
         add_report_parser = None
     if add_report_parser is not None:
         add_report_parser(sub)
+        from dashboards.runs import add_runs_parser
+
+        add_runs_parser(sub)
     return p
 
 

@@ -179,11 +179,15 @@ class OracleConfig:
 class Psi0Config:
     """The pretrained reward ψ0. ``path`` "" = pretrain one on the bank (cached by content hash)."""
 
-    path: str = ""  # a flora checkpoint dir, or a folder of reference `*_reward_model_{i}.pt` files
+    # a flora checkpoint dir, or a folder of reference `*_reward_model_{i}.pt` files; online trials also
+    # take "scratch" (a fresh ensemble: PEBBLE from scratch, full adapter only)
+    path: str = ""
     queries: int = 500  # original-reward preferences used to pretrain ψ0 (and stored as D_orig)
+    online_steps: int = 100_000  # env steps of the PEBBLE run that pretrains ψ0 for online trials
 
     def validate(self, prefix: str) -> None:
         _check(self.queries > 0, f"{prefix}queries", f"must be > 0, got {self.queries}")
+        _check(self.online_steps > 0, f"{prefix}online_steps", f"must be > 0, got {self.online_steps}")
 
 
 @dataclass(frozen=True)
@@ -227,12 +231,118 @@ class ResourcesConfig:
         _check(self.max_restarts >= 0, f"{prefix}max_restarts", f"must be >= 0, got {self.max_restarts}")
 
 
+# SAC presets (issue #6, item 1). "paper": algorithms.md §4 per suite (DMC as FLoRA's walker runs,
+# Meta-World as B-Pref's overrides). "cpu": sized for a 2-core machine: 256x2 nets at batch 256 run
+# ~90 updates/s in bf16 on one core, against ~3-6 for the paper's 1024x2 at batch 1024 (bench/agent.py),
+# and learn cheetah-run past 200 within 100k steps (README; sweeps/configs/sac_cheetah_cpu.yaml).
+AGENT_PRESETS: dict[tuple[str, str], dict[str, Any]] = {
+    ("paper", "dm_control"): {"hidden": 1024, "layers": 2, "batch": 1024, "lr": 5e-4},
+    ("paper", "metaworld"): {"hidden": 256, "layers": 3, "batch": 512, "lr": 3e-4},
+    ("cpu", "dm_control"): {"hidden": 256, "layers": 2, "batch": 256, "lr": 5e-4},
+    ("cpu", "metaworld"): {"hidden": 256, "layers": 2, "batch": 256, "lr": 3e-4},
+}
+# Steps between feedback rounds in the paper's schedule (algorithms.md §3).
+PAPER_FEEDBACK_EVERY = {"dm_control": 20_000, "metaworld": 5_000}
+TRAIN_REWARDS = ("learned", "original", "target")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The SAC agent of online trials (algorithms.md §4). Size fields at 0 take the preset's value."""
+
+    preset: str = "cpu"  # cpu | paper, resolved per suite (AGENT_PRESETS)
+    hidden: int = 0
+    layers: int = 0
+    batch: int = 0
+    lr: float = 0.0
+    alpha_lr: float = 1e-4
+    init_temperature: float = 0.1
+    discount: float = 0.99
+    tau: float = 0.005
+    target_every: int = 2  # env steps between soft target updates (reference: 2)
+    # bf16 autocast for the matmuls (AMX); losses, targets and Adam state stay fp32 (bench/agent.py)
+    bf16: bool = True
+
+    def validate(self, prefix: str) -> None:
+        _check(self.preset in ("cpu", "paper"), f"{prefix}preset", f"must be cpu or paper, got {self.preset!r}")
+        for name in ("hidden", "layers", "batch"):
+            v = getattr(self, name)
+            _check(v >= 0, f"{prefix}{name}", f"must be >= 0 (0 = preset), got {v}")
+        _check(self.lr >= 0, f"{prefix}lr", f"must be >= 0 (0 = preset), got {self.lr}")
+        _check(self.alpha_lr > 0, f"{prefix}alpha_lr", f"must be > 0, got {self.alpha_lr}")
+        _check(self.init_temperature > 0, f"{prefix}init_temperature", f"must be > 0, got {self.init_temperature}")
+        _check(0.0 <= self.discount < 1.0, f"{prefix}discount", f"must be in [0, 1), got {self.discount}")
+        _check(0.0 < self.tau <= 1.0, f"{prefix}tau", f"must be in (0, 1], got {self.tau}")
+        _check(self.target_every >= 1, f"{prefix}target_every", f"must be >= 1, got {self.target_every}")
+
+    def resolved(self, suite: str) -> dict[str, Any]:
+        """Concrete hyperparameters for ``suite``: the preset, overridden by every non-zero size field."""
+        out = dict(AGENT_PRESETS[(self.preset, suite)])
+        for name in ("hidden", "layers", "batch", "lr"):
+            if getattr(self, name):
+                out[name] = getattr(self, name)
+        out.update(alpha_lr=self.alpha_lr, init_temperature=self.init_temperature, discount=self.discount,
+                   tau=self.tau, target_every=self.target_every, bf16=self.bf16)
+        return out
+
+
+@dataclass(frozen=True)
+class OnlineConfig:
+    """Online trials (issue #6): PEBBLE + FLoRA's Algorithm 1 on a live env."""
+
+    steps: int = 100_000  # N env steps
+    # What SAC trains on: learned = the adapted reward model (Algorithm 1); original = the task's own
+    # reward (the SAC check); target = original + style_weight * style (the oracle's reward, an upper bound).
+    reward: str = "learned"
+    seed_steps: int = 1000  # uniform random actions first, no updates (reference 1000)
+    unsup_steps: int = 9000  # then PEBBLE state-entropy pretraining (reference 9000; learned reward only)
+    feedback_every: int = 0  # M steps between rounds; 0 = paper (20k DMC / 5k Meta-World) for the paper
+    # preset, else evenly spaced so the last round leaves as many steps after it as between rounds
+    query_episodes: int = 20  # candidate segments come from this many most recent episodes
+    reset_updates: int = 100  # SAC updates right after the critic reset (reference update_after_reset)
+    label_every: int = 250  # new rows get learned rewards in blocks of this many (one batched inference)
+    knn_k: int = 5
+    eval_every: int = 10_000
+    eval_episodes: int = 10
+    checkpoint_every: int = 0  # 0 = at every evaluation
+    checkpoint_buffer: bool = True  # also store the replay buffer, so --resume continues exactly
+
+    def validate(self, prefix: str) -> None:
+        _check(self.steps >= 1, f"{prefix}steps", f"must be >= 1, got {self.steps}")
+        _check(self.reward in TRAIN_REWARDS, f"{prefix}reward", f"must be one of {list(TRAIN_REWARDS)}, got {self.reward!r}")
+        _check(self.seed_steps >= 1, f"{prefix}seed_steps", f"must be >= 1, got {self.seed_steps}")
+        _check(self.unsup_steps >= 0, f"{prefix}unsup_steps", f"must be >= 0, got {self.unsup_steps}")
+        if self.reward == "learned":
+            _check(self.start < self.steps, f"{prefix}steps",
+                   f"must exceed seed_steps + unsup_steps ({self.start}), got {self.steps}")
+        else:
+            _check(self.seed_steps < self.steps, f"{prefix}steps", f"must exceed seed_steps ({self.seed_steps}), got {self.steps}")
+        _check(self.feedback_every >= 0, f"{prefix}feedback_every", f"must be >= 0, got {self.feedback_every}")
+        _check(self.query_episodes >= 1, f"{prefix}query_episodes", f"must be >= 1, got {self.query_episodes}")
+        _check(self.reset_updates >= 0, f"{prefix}reset_updates", f"must be >= 0, got {self.reset_updates}")
+        _check(self.label_every >= 1, f"{prefix}label_every", f"must be >= 1, got {self.label_every}")
+        _check(self.knn_k >= 1, f"{prefix}knn_k", f"must be >= 1, got {self.knn_k}")
+        _check(self.eval_every >= 1, f"{prefix}eval_every", f"must be >= 1, got {self.eval_every}")
+        _check(self.eval_episodes >= 1, f"{prefix}eval_episodes", f"must be >= 1, got {self.eval_episodes}")
+        _check(self.checkpoint_every >= 0, f"{prefix}checkpoint_every", f"must be >= 0, got {self.checkpoint_every}")
+
+    @property
+    def start(self) -> int:
+        """The step of the first feedback round (PEBBLE: right after the unsupervised phase)."""
+        return self.seed_steps + self.unsup_steps
+
+
+MODES = ("offline", "online")
+
+
 @dataclass(frozen=True)
 class TrialConfig:
-    """One offline trial of `flora adapt`: bank x ψ0 x (adapter, scheme) x budget x seed."""
+    """One trial. ``mode`` offline (`flora adapt`): bank x ψ0 x (adapter, scheme) x budget x seed;
+    online (`flora train`): SAC + PEBBLE + Algorithm 1 on a live env (``agent``, ``online``)."""
 
     method: str = "flora"  # a short name from METHODS, or "custom" with adapter.kind and scheme.kind set
     seed: int = 0
+    mode: str = "offline"
     env: EnvConfig = field(default_factory=EnvConfig)
     bank: BankConfig = field(default_factory=BankConfig)
     psi0: Psi0Config = field(default_factory=Psi0Config)
@@ -243,8 +353,11 @@ class TrialConfig:
     oracle: OracleConfig = field(default_factory=OracleConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     resources: ResourcesConfig = field(default_factory=ResourcesConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
 
     def __post_init__(self) -> None:
+        _check(self.mode in MODES, "mode", f"must be one of {list(MODES)}, got {self.mode!r}")
         if self.method != "custom" and self.method not in METHODS:
             raise ConfigError("method", f"unknown method {self.method!r}; choose from {list(METHODS) + ['custom']}")
         if self.method == "custom":
@@ -263,6 +376,12 @@ class TrialConfig:
         self.oracle.validate("oracle.")
         self.eval.validate("eval.")
         self.resources.validate("resources.")
+        self.agent.validate("agent.")
+        self.online.validate("online.")
+        if self.psi0.path == "scratch":
+            _check(self.mode == "online", "psi0.path", "'scratch' (PEBBLE from scratch) is for online trials")
+            _check(self.adapter_kind == "full", "psi0.path", f"'scratch' trains a fresh ensemble, which needs the full "
+                                                             f"adapter; method {self.method!r} uses {self.adapter_kind!r}")
 
     @property
     def adapter_kind(self) -> str:

@@ -24,17 +24,12 @@ import numpy as np
 from flora import cache
 from flora.config import TrialConfig, to_dict
 from flora.envs import registry
+from flora.feedback import feedback_round, round_sizes
 from flora.errors import DataError
 from flora.metrics import MetricSink, NullSink
 from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory, WorkerSpec
 from flora.seeding import make_rng
 from flora.types import Preferences
-
-
-def round_sizes(budget: int, rounds: int) -> list[int]:
-    """Split ``budget`` over ``rounds`` as evenly as possible, larger rounds first."""
-    base, extra = divmod(budget, rounds)
-    return [base + (1 if i < extra else 0) for i in range(rounds)]
 
 
 class TrialCoordinator:
@@ -172,9 +167,6 @@ class TrialCoordinator:
         psi0 = self.psi0_dir(bank, train)
         t_setup = time.perf_counter() - t0
 
-        surf = c.scheme_kind == "surf"
-        crop = c.scheme.surf_crop if surf else 0
-        stored_len = c.query.segment + 2 * crop  # SURF stores 60 steps, labels the central 50 (§6.1)
         d_orig = psi0 / "d_orig.npz"
         learner = self.roles.learner(LearnerSpec(
             str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
@@ -187,20 +179,12 @@ class TrialCoordinator:
         probe_psi0 = learner.reward(probe["inputs"])
         rng = make_rng(c.seed, "queries")
 
-        from flora.preferences.selectors import candidates_for, select
+        def sample(k: int, length: int):
+            return train.sample_pairs(k, length, rng, self.style)
 
         history: list[dict[str, float]] = []
         for n in round_sizes(c.query.budget, c.query.rounds):
-            k = n if c.query.selector == "uniform" else candidates_for(n, c.query.large_batch)
-            cand = train.sample_pairs(k, stored_len, rng, self.style)
-            probs = None
-            if c.query.selector != "uniform":
-                probs = learner.member_probs(cand.window(crop, crop + c.query.segment) if surf else cand)
-            chosen = cand.take(select(c.query.selector, probs, n, rng))
-            labels = oracle.label(chosen.window(crop, crop + c.query.segment) if surf else chosen)
-            new = Preferences.from_labels(chosen, labels)
-            unlabelled = train.sample_pairs(n * c.scheme.surf_unlabelled_ratio, stored_len, rng, self.style) if surf else None
-            metrics = learner.update(new, unlabelled) if len(new) else {}
+            metrics, _new = feedback_round(c, learner, oracle, sample, n, rng)
             metrics = {**metrics, "pref/labels_used": float(oracle.used)}
             history.append(metrics)
             self.sink.log(metrics, step=int(oracle.used))
@@ -254,3 +238,13 @@ def final_metrics(result: dict[str, Any]) -> dict[str, float]:
     out["wall_s"] = float(result["wall_s"])
     return out
 
+
+
+def run_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
+              progress: bool = False) -> dict[str, Any]:
+    """One trial of either mode: offline (:class:`TrialCoordinator`) or online (:class:`flora.online.trial.OnlineTrial`)."""
+    if cfg.mode == "online":
+        from flora.online.trial import run_online_trial
+
+        return run_online_trial(cfg, roles, sink, progress)
+    return run_offline_trial(cfg, roles, sink, progress)

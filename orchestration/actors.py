@@ -91,6 +91,9 @@ class EnvWorkerHost(RoleHost):
         # No progress callback across processes: the contract says remote callers omit it.
         return self._role().collect(steps, policy, seed)
 
+    def evaluate(self, actor: dict, episodes: int, seed: int) -> list:
+        return self._role().evaluate(actor, episodes, seed)
+
     def info(self) -> dict:
         return self._role().info()
 
@@ -104,8 +107,14 @@ class LearnerHost(RoleHost):
     def update(self, new: Any, unlabelled: Any = None) -> dict:
         return self._role().update(new, unlabelled)
 
-    def reward(self, inputs: Any) -> Any:
-        return self._role().reward(inputs)
+    def reward(self, inputs: Any, bf16: bool = False) -> Any:
+        return self._role().reward(inputs, bf16=bf16)
+
+    def resume(self, state: Any, labelled: Any) -> None:
+        return self._role().resume(state, labelled)
+
+    def labelled_set(self) -> Any:
+        return self._role().labelled_set()
 
     def member_probs(self, pairs: Any) -> Any:
         return self._role().member_probs(pairs)
@@ -192,13 +201,13 @@ class TrialHost:
         os.environ.update(self.env)
         try:
             from flora.config import trial_config
-            from flora.trial import TrialCoordinator
+            from flora.trial import run_trial
 
             cfg = trial_config(self.config)
             roles = RayRoles(self.pg, cfg.resources, self.tag, start_timeout_s=self.timeouts["start_s"],
                              call_timeout_s=self.timeouts["call_s"], warm_learner=self.warm_learner)
             sink = _HubSink(self.hub, self.key, self.timeouts["report_s"])
-            result = TrialCoordinator(cfg, roles, sink).run()
+            result = run_trial(cfg, roles, sink)
             result["orchestration"] = {"coordinator_start_s": t_entry - self.t_created if self.t_created else 0.0,
                                        **roles.stats()}
             return {"ok": True, "result": result}

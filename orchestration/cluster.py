@@ -69,9 +69,9 @@ def run_trial(config: Mapping[str, Any], executor: str = "inline", *,
         raise ConfigError("executor", f"unknown executor {executor!r}; choose from {list(EXECUTORS)}")
     cfg = trial_config(dict(config))  # user errors first, the same way on both executors
     if executor == "inline":
-        from flora.trial import run_offline_trial
+        from flora.trial import run_trial as run_local
 
-        return run_offline_trial(cfg, sink=_ProgressSink(progress) if progress else None)
+        return run_local(cfg, sink=_ProgressSink(progress) if progress else None)
 
     from orchestration.executors import TrialRequest
     from orchestration.ray_executor import RayExecutor

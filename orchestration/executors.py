@@ -74,9 +74,9 @@ class _CallbackSink:
 def run_trial_inline(config: dict, sink=None) -> dict[str, Any]:
     """Build the TrialConfig and run the offline trial with plain objects in this process."""
     from flora.config import trial_config
-    from flora.trial import run_offline_trial
+    from flora.trial import run_trial
 
-    return run_offline_trial(trial_config(config), sink=sink)
+    return run_trial(trial_config(config), sink=sink)
 
 
 def describe_error(exc: BaseException) -> str:

@@ -198,20 +198,24 @@ class EnvWorkerProxy(_Proxy):
                 progress(len(traj))
         return result
 
+    def evaluate(self, actor: dict, episodes: int, seed: int) -> Sequence:
+        """Start ``evaluate`` on the actor; a lazy sequence as :meth:`collect` (workers run in parallel)."""
+        return _PendingCollect(self, self._submit("evaluate", actor, episodes, seed), "evaluate")
+
     def info(self) -> dict:
         return self._call("info")
 
 
 class _PendingCollect(Sequence):
-    """The trajectories of one in-flight ``collect`` call; fetched (once) on first use."""
+    """The trajectories of one in-flight ``collect`` or ``evaluate`` call; fetched (once) on first use."""
 
-    def __init__(self, proxy: EnvWorkerProxy, pending: tuple[Any, float]):
-        self._proxy, self._pending = proxy, pending
+    def __init__(self, proxy: EnvWorkerProxy, pending: tuple[Any, float], method: str = "collect"):
+        self._proxy, self._pending, self._method = proxy, pending, method
         self._value: list | None = None
 
     def _get(self) -> list:
         if self._value is None:
-            self._value = list(self._proxy._resolve("collect", self._pending))
+            self._value = list(self._proxy._resolve(self._method, self._pending))
         return self._value
 
     def __len__(self) -> int:
@@ -232,8 +236,14 @@ class LearnerProxy(_Proxy):
     def update(self, new: Any, unlabelled: Any = None) -> dict:
         return self._call("update", new, unlabelled)
 
-    def reward(self, inputs: Any) -> Any:
-        return self._call("reward", inputs)
+    def reward(self, inputs: Any, bf16: bool = False) -> Any:
+        return self._call("reward", inputs, bf16)
+
+    def resume(self, state: Any, labelled: Any) -> None:
+        return self._call("resume", state, labelled)
+
+    def labelled_set(self) -> Any:
+        return self._call("labelled_set")
 
     def member_probs(self, pairs: Any) -> Any:
         return self._call("member_probs", pairs)

@@ -37,6 +37,8 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                      help=f"MLflow tracking URI (overrides ${TRACKING_ENV} and the spec; default sqlite:///mlflow.db)")
     run.add_argument("--force", action="store_true", help="continue a study whose spec changed")
     run.add_argument("--smoke", action="store_true", help="2 tiny trials, study <name>-smoke (a quick check)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a TrialConfig field of the spec's base (e.g. psi0.path=DIR)")
     run.set_defaults(func=cmd_sweep_run)
 
     status = sub.add_parser("status", help="trial counts and best trials of a sweep")
@@ -83,7 +85,9 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     from sweeps.spec import load_spec, smoke
 
     try:  # everything up to here touches no storage (issue #5, item 4)
-        sweep = load_spec(args.spec)
+        from flora.cli import _parse_sets
+
+        sweep = load_spec(args.spec, _parse_sets(args.set))
         if args.smoke:
             sweep = smoke(sweep)
         sweep.check_runnable()

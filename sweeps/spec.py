@@ -3,7 +3,7 @@
 The YAML is W&B-shaped and maps onto Optuna (orchestration.md §5.1)::
 
     name: walker-rank            # = Optuna study name; MLflow experiment flora/<env>/<name>
-    mode: offline                # offline | online (online trials land with issue #6)
+    mode: offline                # offline (flora adapt) | online (flora train: SAC + PEBBLE + Algorithm 1)
     method: grid                 # sampler: tpe | gp | nsga2 | random | grid | bruteforce
     seed: 0                      # sampler seed
     metric: {name: pref_acc/target, goal: maximize}    # or metrics: [...] (>= 2 = Pareto)
@@ -44,13 +44,19 @@ SAMPLERS = ("tpe", "gp", "nsga2", "random", "grid", "bruteforce")
 # What a trial reports (flora.trial.final_metrics; the online tier: style.md §9 "Metric names").
 OFFLINE_METRICS = ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target", "epic/style", "retention",
                    "trainable_params", "labels_used", "wall_s")
-ONLINE_METRICS = ("eval/original_return", "eval/style_return", "eval/success_rate")
+ONLINE_METRICS = ("eval/original_return", "eval/style_return", "eval/success_rate", "eval/learned_return",
+                  "trainable_params", "labels_used", "wall_s")
 # Keys left out of the spec hash: changing them does not change what a trial computes, so a resumed
 # sweep may raise run_cap, move storage or change concurrency without --force.
 UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage", "tracking_uri")
 # --smoke: tiny sizes (the issue's probe trial); searched size parameters become these constants.
 SMOKE_SIZES = {"bank.steps": 3000, "psi0.queries": 50, "query.budget": 20, "query.rounds": 2, "eval.pairs": 100,
                "eval.epic_transitions": 100}
+# --smoke for online sweeps: a few thousand env steps, two feedback rounds, two eval episodes.
+ONLINE_SMOKE_SIZES = {"online.steps": 3000, "online.seed_steps": 500, "online.unsup_steps": 500,
+                      "online.feedback_every": 0, "online.eval_every": 1000, "online.eval_episodes": 2,
+                      "query.budget": 10, "query.rounds": 2, "psi0.online_steps": 2000, "psi0.queries": 10,
+                      "agent.preset": "cpu", "agent.hidden": 64, "agent.batch": 64}
 _COMBO_LIMIT = 512  # check every combination of bounds when there are at most this many
 
 
@@ -150,16 +156,19 @@ class Sweep:
         return registry.spec(str(name)).name
 
     def check_runnable(self) -> None:
-        """Raise for specs that validate but cannot run yet."""
-        if self.mode == "online":
-            raise SpecError("mode", "online trials are not available yet (issue #6)")
+        """Raise for specs that validate but cannot run (none left since online trials landed, issue #6)."""
+        return None
 
 
 # ----------------------------------------------------------------------------------------------------------------
 # Loading
 
-def load_spec(path: str | Path) -> Sweep:
-    """Read and validate a YAML spec file. Raises SpecError (exit code 2 at the CLI)."""
+def load_spec(path: str | Path, sets: Mapping[str, Any] | None = None) -> Sweep:
+    """Read and validate a YAML spec file. Raises SpecError (exit code 2 at the CLI).
+
+    ``sets`` ({"psi0.path": "/ckpt"}) override TrialConfig fields of the spec's ``base`` by dotted path
+    (``flora sweep run --set``), e.g. where a checkpoint folder lives on this machine.
+    """
     import yaml
 
     p = Path(path)
@@ -173,6 +182,18 @@ def load_spec(path: str | Path) -> Sweep:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         raise SpecError("", f"{p} is not valid YAML{where}: {getattr(exc, 'problem', exc)}") from None
+    if sets:
+        from flora.config import apply_overrides
+
+        if not isinstance(data, Mapping):
+            raise SpecError("", f"a sweep spec is a mapping at the top level, got {type(data).__name__}")
+        base = data.get("base") or {}
+        if not isinstance(base, Mapping):
+            raise SpecError("base", f"expected a mapping, got {base!r}")
+        try:
+            data = {**data, "base": apply_overrides(base, sets)}
+        except ConfigError as exc:
+            raise SpecError(f"--set {exc.key}", str(exc).removeprefix(f"{exc.key}: ")) from None
     return parse_spec(data)
 
 
@@ -284,6 +305,10 @@ def parse_spec(data: Any) -> Sweep:
             seeds = tuple(m.seeds)
 
     base = dict(m.base)
+    if "mode" in base and base["mode"] != m.mode:
+        raise SpecError("base.mode", f"{base['mode']!r} contradicts the spec's mode {m.mode!r}; set it once, at the top")
+    if m.mode == "online":
+        base["mode"] = "online"  # the trials' own mode field (offline is the TrialConfig default)
     if m.resources is not None:
         base["resources"] = {**base.get("resources", {}), **m.resources}
 
@@ -394,16 +419,17 @@ def _why(exc: ConfigError, name: str, value: Any) -> str:
 def smoke(sweep: Sweep) -> Sweep:
     """The same sweep shrunk to 2 tiny trials (issue #5, item 5): study ``<name>-smoke``, one seed,
     run_cap 2, tiny bank/ψ0/budget/eval sizes; searched size parameters become those constants."""
+    sizes = ONLINE_SMOKE_SIZES if sweep.mode == "online" else SMOKE_SIZES
     dims = []
     for d in sweep.dims:
-        if d.name in SMOKE_SIZES:
-            dims.append(Dimension(d.name, "constant", value=SMOKE_SIZES[d.name], where={"value": "value"}))
+        if d.name in sizes:
+            dims.append(Dimension(d.name, "constant", value=sizes[d.name], where={"value": "value"}))
         else:
             dims.append(d)
     if not searched(dims):  # keep something to sample: the first searched dimension, as it was
         first = next(d for d in sweep.dims if d.searched)
         dims = [first if d.name == first.name else d for d in dims]
-    base = resolve(sweep.base, [], {k: v for k, v in SMOKE_SIZES.items() if k not in {d.name for d in dims if d.searched}})
+    base = resolve(sweep.base, [], {k: v for k, v in sizes.items() if k not in {d.name for d in dims if d.searched}})
     raw = {**sweep.raw, "name": f"{sweep.name}-smoke"}
     out = replace(sweep, name=f"{sweep.name}-smoke", dims=tuple(dims), base=base, seeds=sweep.seeds[:1],
                   run_cap=2, max_concurrency=min(sweep.max_concurrency, 2), raw=raw)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -47,3 +48,16 @@ def tiny_trial() -> dict:
     import copy
 
     return copy.deepcopy(TINY_TRIAL)
+
+
+# Tiny online trial (issue #6): 1.5k env steps of SAC + PEBBLE on walker with the paper authors' ψ0.
+REFERENCE_WALKER = Path(__file__).resolve().parents[1].parent / "shared/checkpoints/reference-walker"
+TINY_ONLINE = {
+    "mode": "online", "method": "flora", "seed": 0,
+    "env": {"name": "walker-walk", "style": "walker/upright"},
+    "psi0": {"path": str(REFERENCE_WALKER)},
+    "agent": {"hidden": 32, "batch": 32},
+    "query": {"budget": 6, "rounds": 3, "large_batch": 2},
+    "online": {"steps": 1500, "seed_steps": 200, "unsup_steps": 300, "feedback_every": 300, "eval_every": 500,
+               "eval_episodes": 1, "query_episodes": 5, "label_every": 50},
+}

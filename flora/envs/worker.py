@@ -106,6 +106,24 @@ class EnvWorker:
             v.flags.writeable = False
         return Trajectory(styles=style_arrays, **arrays)
 
+    def evaluate(self, actor: dict[str, np.ndarray], episodes: int, seed: int) -> list[Trajectory]:
+        """Roll out ``episodes`` whole episodes of the deterministic policy ``tanh(mu(obs))``.
+
+        Args:
+          actor: :meth:`flora.agents.sac.SAC.actor_numpy` weights; episodes: >= 1; seed: episode
+            ``e`` resets the physics from (worker env seed, "eval", seed, e), so one call's result
+            depends only on its arguments.
+        Returns: trajectories as :meth:`collect` returns them.
+        """
+        from flora.agents.policy import NumpyActor
+
+        pi = NumpyActor(actor, self.task.act_dim)
+        out = []
+        for e in range(int(episodes)):
+            obs, _ = self.env.reset(seed=child_seed(self.env_seed, "eval", int(seed), e))
+            out.append(self._episode(obs, pi, self.task.episode_len))
+        return out
+
     def info(self) -> dict:
         """Task facts: name, suite, obs/act sizes, episode length, styles, default style, seeds."""
         t = self.task

@@ -126,6 +126,15 @@ class RewardLearner:
         self._unmerge()
         self.adapter.load_adapter_state(state)
 
+    def resume(self, state: Mapping[str, np.ndarray], labelled: Preferences | None) -> None:
+        """Restore a checkpoint: adapter weights plus the labelled set later rounds train on (no training here)."""
+        self.set_state(state)
+        self.labelled = labelled if labelled is not None and len(labelled) else None
+
+    def labelled_set(self) -> Preferences | None:
+        """Every preference trained on so far (what a checkpoint persists)."""
+        return self.labelled
+
     def trainable_params(self) -> int:
         """Trainable scalars per member (LoRA r=16 on walker: 20,960)."""
         return self.adapter.num_trainable(per_member=True)

@@ -1,8 +1,8 @@
 """Every bundled spec (sweeps/*.yaml) runs with ``--smoke --inline`` (issue #5, item 5; style.md §10 rule 10).
 
-``--smoke`` shrinks a spec to 2 tiny trials of flora's real offline trial. The online spec
-(paper_table.yaml, ``mode: online``) is asserted to stop with the clear not-yet-available error
-(issue #6), creating nothing. The MLflow layout of one smoke run is checked in detail (orchestration.md §5.2).
+``--smoke`` shrinks a spec to 2 tiny trials of flora's real offline or online trial (online: a few
+thousand env steps of SAC + PEBBLE, ψ0 pretrained online where the spec gives none, issue #6). The
+MLflow layout of each smoke run is checked in detail (orchestration.md §5.2).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from sweeps.cli import main  # noqa: E402
 from sweeps.resume import make_storage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
+REFERENCE = ROOT.parent / "shared/checkpoints/reference-walker"
 BUNDLED = sorted((ROOT / "sweeps").glob("*.yaml"))
 
 
@@ -33,11 +34,9 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     spec = yaml.safe_load(path.read_text())
     args = ["sweep", "run", str(path), "--smoke", "--inline", "--storage", f"sqlite:///{tmp_path}/optuna.db",
             "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
-    if spec.get("mode") == "online":
-        assert main(args) == 2
-        assert "mode: online trials are not available yet (issue #6)" in capsys.readouterr().err
-        assert not list(tmp_path.iterdir())
-        return
+    online = spec.get("mode") == "online"
+    if online and "psi0" in spec.get("base", {}):
+        args += ["--set", f"psi0.path={REFERENCE}"]  # the authors' walker checkpoint, wherever shared/ is
     shutil.copy(mlflow_template, tmp_path / "mlflow.db")
     assert main(args) == 0, capsys.readouterr().err[-3000:]
     out = capsys.readouterr().out
@@ -46,10 +45,10 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     name = f"{spec['name']}-smoke"
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
-    _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec)
+    _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online)
 
 
-def _check_layout(client: MlflowClient, name: str, study, spec: dict) -> None:
+def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False) -> None:
     exp = client.get_experiment_by_name(f"flora/walker-walk/{name}")
     assert exp is not None
     (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
@@ -71,9 +70,16 @@ def _check_layout(client: MlflowClient, name: str, study, spec: dict) -> None:
         for key in ("method", "adapter", "scheme", "budget", "env", "seed", "flora.pareto", "flora.state"):
             assert key in run.data.tags, key
         assert run.data.tags["flora.state"] == "COMPLETE"
-        assert run.data.params["query.budget"] == "20" and "adapter.rank" in run.data.params
         for metric in study.metric_names:
             assert run.data.metrics[f"final/{metric}"] == pytest.approx(
                 t.values[study.metric_names.index(metric)])
+        if online:  # curves at x = env step; feedback rounds at the schedule's steps (SMOKE: 2 of 5 labels)
+            assert run.data.params["mode"] == "online" and run.data.params["query.budget"] == "10"
+            for key in ("eval/original_return", "eval/style_return"):
+                assert [m.step for m in client.get_metric_history(run.info.run_id, key)] == [1000, 2000, 3000]
+            history = client.get_metric_history(run.info.run_id, "pref/labels_used")
+            assert [(m.step, m.value) for m in history] == [(1000, 5.0), (2000, 10.0)]
+            continue
+        assert run.data.params["query.budget"] == "20" and "adapter.rank" in run.data.params
         history = client.get_metric_history(run.info.run_id, "pref/labels_used")
         assert [m.step for m in history] == [int(m.value) for m in history] == [10, 20], "step = labels used"

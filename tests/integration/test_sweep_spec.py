@@ -90,13 +90,17 @@ def test_spec_hash_ignores_operational_keys_only():
     assert parse_spec({**spec, "parameters": {"adapter.rank": {"values": [2, 16]}}}).sha != a.sha
 
 
-def test_online_spec_validates_but_is_refused_at_run_time(tmp_path, capsys, monkeypatch):
-    """Online trials land with issue #6: a clear error, exit 2, nothing written."""
+def test_online_spec_errors_name_their_key(tmp_path, capsys, monkeypatch):
+    """Online sweeps validate like offline ones: a wrong online key or a contradicting base.mode is exit 2,
+    nothing written (issue #6)."""
     monkeypatch.chdir(tmp_path)
-    rc = main(["sweep", "run", str(ROOT / "sweeps" / "paper_table.yaml"), "--smoke", "--inline",
-               "--storage", f"sqlite:///{tmp_path}/o.db", "--tracking-uri", f"sqlite:///{tmp_path}/m.db"])
-    err = capsys.readouterr().err
-    assert rc == 2 and "mode: online trials are not available yet (issue #6)" in err
+    spec = ROOT / "sweeps" / "online_walker_cpu.yaml"
+    for sets, key in ((["--set", "online.stepz=3"], "online.stepz"), (["--set", "mode=offline"], "base.mode"),
+                      (["--set", "online.steps=100"], "base.online.steps")):
+        rc = main(["sweep", "run", str(spec), "--inline", "--storage", f"sqlite:///{tmp_path}/o.db",
+                   "--tracking-uri", f"sqlite:///{tmp_path}/m.db", *sets])
+        err = capsys.readouterr().err
+        assert rc == 2 and key in err, err
     assert not list(tmp_path.iterdir())
 
 

@@ -46,7 +46,7 @@ class SupervisedScheme:
         if n == 0:
             raise ValueError("supervised fit needs at least one labelled pair")  # the learner guards this
         first, second = pair_tensors(labelled.pairs)
-        label = torch.from_numpy(np.ascontiguousarray(labelled.label, dtype=np.float32))
+        label = torch.from_numpy(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
         self._begin(ctx, rng)
         cfg, members = ctx.cfg, ctx.members
         steps, epochs, acc, loss_mean = 0, 0, 0.0, 0.0

@@ -1,0 +1,200 @@
+"""A preallocated replay buffer that also serves preference queries (algorithms.md §9 items 8, 13, 14).
+
+Rows are written in env-step order by one training env. Each row keeps what SAC needs (obs, act,
+next_obs, not_done, the reward the agent trains on) and what the oracle needs (the true original
+and style rewards), so "segments from recent episodes" are cut from the same memory.
+
+Rewards are *lazy*: a row is sampleable only once its training reward is set (``ready``). The
+learned-reward loop sets rewards in blocks with one batched inference call (``set_rewards``)
+instead of the reference's three single-row forward passes per env step; ``relabel`` recomputes
+every row after each reward update, including after the buffer wraps (the reference relabels only
+``[0, idx)``).
+
+Shapes: N = capacity, D_o / D_a = observation / action sizes. All storage is float32 torch on CPU.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+import torch
+
+from flora.types import PairBatch, SegmentBatch
+
+
+class ReplayBuffer:
+    """Args: capacity N, obs_dim, act_dim; ``styles`` every style name of the task (S columns) and ``style``
+    the one the oracle scores. Attributes: ``size`` rows stored, ``ready`` rows with rewards."""
+
+    FIELDS = ("obs", "act", "next_obs", "reward", "not_done", "original", "styles", "success")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int, styles: tuple[str, ...] = ("style",),
+                 style: str | None = None):
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.capacity, self.obs_dim, self.act_dim = int(capacity), int(obs_dim), int(act_dim)
+        n = self.capacity
+        self.obs = torch.zeros(n, obs_dim)
+        self.act = torch.zeros(n, act_dim)
+        self.next_obs = torch.zeros(n, obs_dim)
+        self.reward = torch.zeros(n)
+        self.not_done = torch.zeros(n)
+        self.original = torch.zeros(n)
+        self.style_names = tuple(styles)
+        self.style_col = self.style_names.index(style) if style else 0
+        self.styles = torch.zeros(n, len(self.style_names))
+        self.success = torch.zeros(n, dtype=torch.bool)
+        self.episode = torch.zeros(n, dtype=torch.int64)
+        self.t = torch.zeros(n, dtype=torch.int64)
+        self.total = 0  # rows ever written
+        self.labelled = 0  # rows ever written whose reward is set (a prefix of `total`)
+
+    @property
+    def size(self) -> int:
+        return min(self.total, self.capacity)
+
+    @property
+    def ready(self) -> int:
+        """Rows that may be sampled: stored and with a reward (ever-written rows [total - size, labelled))."""
+        return max(0, self.labelled - (self.total - self.size))
+
+    @property
+    def style(self) -> torch.Tensor:
+        """(N,) the oracle's style column."""
+        return self.styles[:, self.style_col]
+
+    def add(self, obs, act, next_obs, terminated: bool, original: float, styles, episode: int, t: int,
+            reward: float | None = None, success: bool = False) -> None:
+        """Store one step; ``styles`` (S,) in ``style_names`` order. ``reward`` None leaves it unlabelled
+        until :meth:`set_rewards` (learned rewards)."""
+        i = self.total % self.capacity
+        self.obs[i] = torch.from_numpy(np.asarray(obs, np.float32))
+        self.act[i] = torch.from_numpy(np.asarray(act, np.float32))
+        self.next_obs[i] = torch.from_numpy(np.asarray(next_obs, np.float32))
+        self.not_done[i] = 0.0 if terminated else 1.0
+        self.original[i] = float(original)
+        self.styles[i] = torch.as_tensor(styles, dtype=torch.float32)
+        self.success[i] = bool(success)
+        self.episode[i] = int(episode)
+        self.t[i] = int(t)
+        self.total += 1
+        if reward is not None:
+            if self.labelled != self.total - 1:
+                raise RuntimeError("mixing labelled and unlabelled adds")
+            self.reward[i] = float(reward)
+            self.labelled = self.total
+
+    # ------------------------------------------------------------------ rewards
+    def _rows(self, first: int, last: int) -> np.ndarray:
+        """Storage indices of ever-written rows [first, last)."""
+        return np.arange(first, last) % self.capacity
+
+    def pending_inputs(self) -> np.ndarray:
+        """(P, D_o + D_a) reward inputs of the rows written but not yet labelled."""
+        idx = torch.from_numpy(self._rows(max(self.labelled, self.total - self.size), self.total))
+        return torch.cat([self.obs[idx], self.act[idx]], 1).numpy()
+
+    def set_rewards(self, rewards: np.ndarray) -> None:
+        """Label the pending rows (in :meth:`pending_inputs` order)."""
+        first = max(self.labelled, self.total - self.size)
+        if len(rewards) != self.total - first:
+            raise ValueError(f"expected {self.total - first} rewards, got {len(rewards)}")
+        self.reward[torch.from_numpy(self._rows(first, self.total))] = torch.from_numpy(np.array(rewards, np.float32))
+        self.labelled = self.total
+
+    def relabel(self, reward_fn: Callable[[np.ndarray], np.ndarray], chunk: int = 8192) -> int:
+        """Recompute every stored row's reward with ``reward_fn((n, D_o + D_a)) -> (n,)``; returns rows relabelled."""
+        n = self.size
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            x = torch.cat([self.obs[s:e], self.act[s:e]], 1).numpy()
+            # a copy: rewards that crossed from a Ray actor arrive as read-only arrays
+            self.reward[s:e] = torch.from_numpy(np.array(reward_fn(x), dtype=np.float32))
+        self.labelled = self.total
+        return n
+
+    # ------------------------------------------------------------------ sampling
+    def sample(self, batch: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        """A uniform batch of ready rows: obs, act, reward, next_obs, not_done."""
+        n = self.ready
+        if n < 1:
+            raise RuntimeError("no labelled rows to sample")
+        idx = torch.randint(0, n, (batch,), generator=gen)
+        if self.total > self.capacity:
+            idx = (idx + (self.total - self.size)) % self.capacity
+        return {"obs": self.obs[idx], "act": self.act[idx], "reward": self.reward[idx],
+                "next_obs": self.next_obs[idx], "not_done": self.not_done[idx]}
+
+    def sample_obs(self, batch: int, gen: torch.Generator) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """A batch plus its row indices (the state-entropy reward needs the rows themselves)."""
+        n = self.size
+        idx = torch.randint(0, n, (batch,), generator=gen)
+        return ({"obs": self.obs[idx], "act": self.act[idx], "next_obs": self.next_obs[idx],
+                 "not_done": self.not_done[idx]}, idx)
+
+    # ------------------------------------------------------------------ preference queries
+    def episodes(self) -> list[tuple[int, int, int]]:
+        """Complete-or-running episodes still stored: (episode id, first storage row, length), oldest first."""
+        n = self.size
+        if n == 0:
+            return []
+        order = self._rows(self.total - n, self.total)
+        ep = self.episode[torch.from_numpy(order)].numpy()
+        cuts = np.flatnonzero(np.diff(ep)) + 1
+        starts = np.concatenate([[0], cuts])
+        ends = np.concatenate([cuts, [n]])
+        return [(int(ep[s]), int(order[s]), int(e - s)) for s, e in zip(starts, ends)]
+
+    def sample_pairs(self, n: int, length: int, rng: np.random.Generator, recent: int) -> PairBatch:
+        """``n`` pairs of ``length``-step segments from the last ``recent`` episodes (each within one episode).
+
+        Raises:
+          ValueError: no stored episode is at least ``length`` steps long.
+        """
+        eps = [e for e in self.episodes() if e[2] >= length][-recent:]
+        if not eps:
+            raise ValueError(f"no stored episode has {length} steps for a query segment")
+        halves = []
+        for _ in range(2):
+            pick = rng.integers(0, len(eps), n)
+            ids = np.array([eps[k][0] for k in pick], np.int64)
+            first = np.array([eps[k][1] for k in pick], np.int64)
+            start = np.array([rng.integers(0, eps[k][2] - length + 1) for k in pick], np.int64)
+            rows = (first[:, None] + start[:, None] + np.arange(length)[None, :]) % self.capacity
+            r = torch.from_numpy(rows)
+            halves.append(SegmentBatch(self.obs[r].numpy(), self.act[r].numpy(), self.original[r].numpy(),
+                                       self.styles[r, self.style_col].numpy(), ids, start))
+        return PairBatch(*halves)
+
+    def trajectories(self, every: int = 1) -> list:
+        """Stored *complete* episodes (every ``every``-th, oldest first) as :class:`flora.types.Trajectory`:
+        what a segment bank is built from (``flora pretrain --online``)."""
+        from flora.types import Trajectory
+
+        out = []
+        eps = self.episodes()
+        lengths = [n for _, _, n in eps]
+        full = max(lengths) if lengths else 0
+        for k, (_, first, n) in enumerate(eps):
+            if n < full or k % every:
+                continue
+            r = torch.from_numpy(self._rows(first, first + n) % self.capacity)
+            out.append(Trajectory(self.obs[r].numpy(), self.next_obs[r].numpy(), self.act[r].numpy(),
+                                  self.original[r].numpy(),
+                                  {name: self.styles[r, j].numpy() for j, name in enumerate(self.style_names)},
+                                  self.success[r].numpy()))
+        return out
+
+    # ------------------------------------------------------------------ persistence
+    def state_dict(self) -> dict:
+        n = self.size
+        out = {f: getattr(self, f)[:n].clone() for f in self.FIELDS + ("episode", "t")}
+        out.update(total=self.total, labelled=self.labelled)
+        return out
+
+    def load_state_dict(self, state: dict) -> None:
+        n = state["obs"].shape[0]
+        for f in self.FIELDS + ("episode", "t"):
+            getattr(self, f)[:n] = state[f]
+        self.total, self.labelled = int(state["total"]), int(state["labelled"])

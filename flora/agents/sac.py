@@ -1,0 +1,234 @@
+"""Soft Actor-Critic as PEBBLE runs it (algorithms.md §4), written for small nets on a CPU.
+
+The contract the online trial relies on (:class:`SAC`):
+
+* ``act(obs (D_o,), deterministic) -> (D_a,)`` float32 in [-1, 1]; sampling draws from the agent's
+  own torch Generator (style rule 6), the deterministic action is ``tanh(mu)`` (the reference's eval).
+* ``update(batch: dict of tensors) -> dict[str, float]`` one gradient step on critic, actor and
+  temperature; ``batch`` = ``obs (B, D_o)``, ``act (B, D_a)``, ``reward (B,)``, ``next_obs (B, D_o)``,
+  ``not_done (B,)`` where time-limit ends count as *not done* (the reference's ``not_done_no_max``).
+* ``reset_critic()`` fresh Q, target and optimiser; actor and α kept (PEBBLE, after the first reward fit).
+* ``state_dict()/load_state_dict()`` everything needed to resume, optimisers and RNG included.
+
+Why it is faster than a textbook implementation (measured in ``bench/agent.py``):
+* the twin critics are one batched MLP (weights (2, in, out), ``torch.baddbmm``): one kernel per
+  layer for both Qs instead of two;
+* the actor loss reads the critic through *detached* weights, so its backward pass never computes
+  critic weight gradients that would be thrown away;
+* optional bfloat16 autocast for the matmuls (AMX on this CPU); losses, targets and optimiser
+  state stay float32;
+* the target network update is one fused ``torch._foreach_lerp_`` over all tensors.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # reference sac.yaml; tanh-squashed into the range
+
+
+@dataclass(frozen=True)
+class SACParams:
+    """Resolved hyperparameters (see :class:`flora.config.AgentConfig` for presets and meanings)."""
+
+    obs_dim: int
+    act_dim: int
+    hidden: int = 256
+    layers: int = 2
+    batch: int = 256
+    lr: float = 5e-4
+    alpha_lr: float = 1e-4
+    init_temperature: float = 0.1
+    discount: float = 0.99
+    tau: float = 0.005
+    target_every: int = 2
+    bf16: bool = True
+
+
+def _orthogonal(out_f: int, in_f: int, gen: torch.Generator) -> torch.Tensor:
+    """An orthogonal (out_f, in_f) matrix from ``gen`` (QR of a Gaussian, sign-corrected: nn.init.orthogonal_)."""
+    rows, cols = max(out_f, in_f), min(out_f, in_f)
+    a = torch.randn(rows, cols, generator=gen)
+    q, r = torch.linalg.qr(a)
+    q = q * torch.sign(torch.diagonal(r))
+    return (q if out_f >= in_f else q.T).contiguous()
+
+
+class BatchedMLP(nn.Module):
+    """``n`` independent ReLU MLPs evaluated together: x (n, B, in) -> (n, B, out).
+
+    Weights are (n, in, out) so a layer is one ``baddbmm``. Orthogonal init, zero bias (reference).
+    """
+
+    def __init__(self, n: int, in_dim: int, hidden: int, layers: int, out_dim: int, gen: torch.Generator):
+        super().__init__()
+        dims = [in_dim] + [hidden] * layers + [out_dim]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for i, o in zip(dims[:-1], dims[1:]):
+            w = torch.stack([_orthogonal(o, i, gen).T for _ in range(n)])
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(torch.zeros(n, 1, o)))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        last = len(self.weights) - 1
+        for j, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if detach:
+                w, b = w.detach(), b.detach()
+            if j < last:
+                x = F.relu(torch.baddbmm(b, x, w))
+            else:
+                # The output layer always runs in fp32: Q-values of ~100 in bf16 would carry ~0.4 of
+                # rounding noise, the size of a per-step reward, into every TD target.
+                with torch.autocast("cpu", enabled=False):
+                    x = torch.baddbmm(b, x.float(), w)
+        return x
+
+
+class SAC:
+    """Tanh-Gaussian actor, twin critics, learnable temperature with target entropy −|A| (reference SAC)."""
+
+    def __init__(self, params: SACParams, seed: int, threads: int | None = None):
+        if threads is not None:
+            torch.set_num_threads(int(threads))
+        self.p = params
+        self.gen = torch.Generator().manual_seed(int(seed))
+        p = params
+        self.actor = BatchedMLP(1, p.obs_dim, p.hidden, p.layers, 2 * p.act_dim, self.gen)
+        self.log_alpha = torch.tensor(math.log(p.init_temperature), requires_grad=True)
+        self.target_entropy = -float(p.act_dim)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=p.lr, foreach=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=p.alpha_lr, betas=(0.9, 0.999))
+        self.reset_critic()
+        self.updates = 0
+
+    # ------------------------------------------------------------------ networks
+    def reset_critic(self) -> None:
+        """New critic, target and optimiser (PEBBLE's ``reset_critic``); actor and temperature are kept."""
+        p = self.p
+        self.critic = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen)
+        self.critic_target = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for t in self.critic_target.parameters():
+            t.requires_grad_(False)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.p.lr, foreach=True)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        return torch.autocast("cpu", dtype=torch.bfloat16) if self.p.bf16 else contextlib.nullcontext()
+
+    def _policy(self, obs: torch.Tensor, detach: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (B, D_o) -> (mu, log_std), each (B, D_a) float32."""
+        out = self.actor(obs.unsqueeze(0), detach=detach)[0].float()
+        mu, log_std = out.chunk(2, dim=-1)
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (torch.tanh(log_std) + 1.0)
+        return mu, log_std
+
+    def _sample(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Reparameterised tanh-Gaussian sample: (action (B, D_a), log_prob (B,))."""
+        mu, log_std = self._policy(obs)
+        std = log_std.exp()
+        eps = torch.randn(mu.shape, generator=self.gen)
+        u = mu + std * eps
+        a = torch.tanh(u)
+        # log N(u; mu, std) - sum log(1 - tanh(u)^2), the latter in the stable softplus form
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2.0 * (math.log(2.0) - u - F.softplus(-2.0 * u))).sum(-1)
+        return a, logp
+
+    def _q(self, net: BatchedMLP, obs: torch.Tensor, act: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """(2, B) twin Q values in float32."""
+        x = torch.cat([obs, act], dim=-1).unsqueeze(0).expand(2, -1, -1)
+        return net(x, detach=detach)[..., 0].float()
+
+    # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        o = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+        mu, log_std = self._policy(o)
+        if deterministic:
+            a = torch.tanh(mu)
+        else:
+            a = torch.tanh(mu + log_std.exp() * torch.randn(mu.shape, generator=self.gen))
+        return a[0].numpy().astype(np.float32)
+
+    @torch.no_grad()
+    def act_batch(self, obs: np.ndarray) -> np.ndarray:
+        """Deterministic actions for (N, D_o) observations (evaluation workers)."""
+        mu, _ = self._policy(torch.as_tensor(obs, dtype=torch.float32))
+        return torch.tanh(mu).numpy()
+
+    # ------------------------------------------------------------------ learning
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        obs, act, rew = batch["obs"], batch["act"], batch["reward"]
+        next_obs, not_done = batch["next_obs"], batch["not_done"]
+        p = self.p
+        alpha = self.alpha.detach()
+        with self._autocast():
+            with torch.no_grad():
+                next_a, next_logp = self._sample(next_obs)
+                target_q = self._q(self.critic_target, next_obs, next_a).min(0).values - alpha * next_logp
+                target = rew + p.discount * not_done * target_q
+            q = self._q(self.critic, obs, act)
+            critic_loss = (q - target.unsqueeze(0)).pow(2).mean(1).sum()  # sum of the two MSEs (reference)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+
+        with self._autocast():
+            a, logp = self._sample(obs)
+            q_pi = self._q(self.critic, obs, a, detach=True).min(0).values
+            actor_loss = (alpha * logp - q_pi).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+
+        # reference alpha loss uses α, not log α (algorithms.md §4)
+        alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+
+        self.updates += 1
+        if self.updates % p.target_every == 0:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), p.tau)
+        return {"sac/critic_loss": float(critic_loss.detach()), "sac/actor_loss": float(actor_loss.detach()),
+                "sac/alpha": float(alpha), "sac/entropy": float(-logp.detach().mean()),
+                "sac/q": float(q.detach().mean())}  # noqa: E501
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.critic_target.load_state_dict(state["critic_target"])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        # deep copies: Adam keeps same-dtype state tensors as given, which would alias another agent's
+        self.actor_opt.load_state_dict(copy.deepcopy(state["actor_opt"]))
+        self.critic_opt.load_state_dict(copy.deepcopy(state["critic_opt"]))
+        self.alpha_opt.load_state_dict(copy.deepcopy(state["alpha_opt"]))
+        self.gen.set_state(state["gen"])
+        self.updates = int(state["updates"])
+
+    def actor_numpy(self) -> dict[str, np.ndarray]:
+        """The actor's weights as numpy arrays: what crosses to evaluation workers (style rule 7)."""
+        return {k: v.detach().numpy().copy() for k, v in self.actor.state_dict().items()}
+

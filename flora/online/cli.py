@@ -1,0 +1,106 @@
+"""`flora train` and `flora pretrain --online` (issue #6, items 4 and 6).
+
+``flora train CONFIG.yaml [--set key=value ...] [--out DIR] [--resume] [--executor inline|ray]``
+runs one online trial with a progress bar. DIR (default ``runs/<env>-<method>-seed<N>``) receives
+``metrics.jsonl`` (every logged record, x = env step), ``checkpoint/`` on the schedule and
+``result.json`` at the end. ``--resume`` continues DIR's last checkpoint; records logged after it
+by the interrupted run are dropped from ``metrics.jsonl`` so the curve has no duplicates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from flora.errors import ConfigError
+
+
+def load_yaml(path: str) -> dict[str, Any]:
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError("CONFIG", f"{path} does not exist") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError("CONFIG", f"{path} is not valid YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict):
+        raise ConfigError("CONFIG", f"{path} must hold a mapping of TrialConfig fields")
+    return data
+
+
+def online_config(path: str | None, sets: list[str], extra: dict[str, Any] | None = None):
+    from flora.cli import _parse_sets
+    from flora.config import trial_config
+
+    data = load_yaml(path) if path else {}
+    if data.get("mode", "online") != "online":
+        raise ConfigError("mode", f"`flora train` runs online trials; {path} sets mode {data['mode']!r} "
+                                  f"(use `flora adapt` for offline ones)")
+    overrides = {"mode": "online", **(extra or {}), **_parse_sets(sets)}
+    return trial_config(data, **overrides)
+
+
+def _trim_metrics(path: Path, step: int) -> None:
+    """Drop records past ``step`` (logged by the interrupted run after its last checkpoint)."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(ln + "\n" for ln in keep))
+    os.replace(tmp, path)
+
+
+def run_train(cfg, out: Path, resume: bool, executor: str = "inline") -> dict[str, Any]:
+    from flora.cli import _write_json_atomic
+    from flora.metrics import JsonlSink
+    from flora.online.checkpoint import CKPT
+
+    if not resume and (out / CKPT).exists():
+        raise ConfigError("--out", f"{out} already holds a run; pass --resume to continue it or choose another --out")
+    if resume:
+        meta = out / CKPT / "meta.json"
+        if meta.exists():
+            _trim_metrics(out / "metrics.jsonl", int(json.loads(meta.read_text())["step"]))
+    if executor == "ray":
+        if resume:
+            raise ConfigError("--resume", "resume runs inline (the checkpoint lives on this machine's disk)")
+        from flora.config import to_dict
+        from orchestration.cluster import run_trial
+
+        result = run_trial(to_dict(cfg), executor="ray")
+    else:
+        from flora.online.trial import run_online_trial
+
+        out.mkdir(parents=True, exist_ok=True)
+        with JsonlSink(out / "metrics.jsonl") as sink:
+            result = run_online_trial(cfg, sink=sink, progress=True, run_dir=out, resume=resume)
+    _write_json_atomic(out / "result.json", result)
+    return result
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    cfg = online_config(args.config, args.set)
+    out = Path(args.out or f"runs/{cfg.env.name}-{cfg.method_name if cfg.online.reward == 'learned' else cfg.online.reward}"
+                            f"-seed{cfg.seed}")
+    result = run_train(cfg, out, args.resume, args.executor)
+    m = result["metrics"]
+    print(f"{result['method']} on {cfg.env.name} ({result['style']}), {result['env_steps']} steps, "
+          f"{result['labels_used']} labels, {result['wall_s']:.0f} s ({result['steps_per_s']:.0f} steps/s)")
+    for k, v in m.items():
+        print(f"  {k:24s} {v:.1f}")
+    print(f"  run dir                  {out}")
+    return 0
+
+
+def add_train_parser(sub: Any) -> None:
+    tr = sub.add_parser("train", help="one online trial: SAC + PEBBLE + FLoRA's Algorithm 1 (issue #6)")
+    tr.add_argument("config", nargs="?", help="a YAML TrialConfig (mode online is implied)")
+    tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any TrialConfig field by dotted path")
+    tr.add_argument("--out", help="run directory (default runs/<env>-<method>-seed<N>)")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    tr.add_argument("--executor", choices=["inline", "ray"], default="inline")
+    tr.set_defaults(func=cmd_train)

@@ -1,0 +1,90 @@
+"""ψ0 online: PEBBLE on the task's own reward (issue #6, item 4).
+
+``pretrain_online(cfg, out)`` runs one online trial with
+
+* a fresh reward ensemble and the full adapter (PEBBLE from scratch: ``psi0.path = scratch``),
+* an oracle that scores the original reward only (``env.style_weight = 0``),
+* ``psi0.queries`` labels over ``query.rounds`` rounds and ``psi0.online_steps`` env steps,
+* the trial's agent, schedule and seed steps, seeded by ``bank.seed`` (shared inputs never depend on
+  the trial's ``seed``, as in the offline tier),
+
+and stores in ``out``: the trained ensemble as a flora checkpoint (ψ0), every label it was trained on
+(``d_orig.npz``, which co-training needs), a segment bank of the replay buffer's complete episodes
+(``bank.npz``: a spread of behaviour from random to trained, the offline tier's best input) and the
+run's result (``pretrain.json``). Online trials with an empty ``psi0.path`` get theirs from here,
+cached by content (:func:`psi0_online_dir`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from flora import cache
+from flora.config import TrialConfig, to_dict, trial_config
+from flora.metrics import MetricSink
+from flora.roles import RoleFactory
+
+SCRATCH = "scratch"  # psi0.path value: a freshly initialised ensemble (PEBBLE from scratch)
+
+
+def pretrain_config(cfg: TrialConfig) -> TrialConfig:
+    """The PEBBLE run that makes ψ0 for ``cfg``: everything ψ0 depends on, nothing trial-specific."""
+    d = to_dict(cfg)
+    d.update(mode="online", method="finetune", seed=cfg.bank.seed)
+    d["adapter"] = to_dict(type(cfg.adapter)())
+    d["scheme"] = to_dict(type(cfg.scheme)())
+    d["psi0"] = {**d["psi0"], "path": SCRATCH}
+    d["env"] = {**d["env"], "style_weight": 0.0}
+    d["query"] = {**d["query"], "budget": cfg.psi0.queries}
+    d["online"] = {**d["online"], "reward": "learned", "steps": cfg.psi0.online_steps}
+    d["eval"] = to_dict(type(cfg.eval)())
+    return trial_config(d)
+
+
+def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = None, sink: MetricSink | None = None,
+                    progress: bool = False) -> dict[str, Any]:
+    """Run :func:`pretrain_config`'s trial and write ψ0, D_orig, the bank and the result into ``out``."""
+    from flora.online.trial import OnlineTrial
+    from flora.preferences.bank import SegmentBank
+    from flora.rewards.checkpoint import save_ensemble_state, save_preferences
+
+    pcfg = pretrain_config(cfg)
+    trial = OnlineTrial(pcfg, roles, sink, progress)
+    saved: dict[str, Any] = {}
+
+    def keep(t: OnlineTrial) -> None:  # before the trial releases its learner
+        saved["state"] = t.learner.get_state()
+        saved["prefs"] = t.learner.labelled_set()
+        saved["trajs"] = t.buffer.trajectories()
+
+    trial.on_finish = keep
+    result = trial.run()
+    spec = trial.spec
+    out.mkdir(parents=True, exist_ok=True)
+    provenance = {"source": "flora pretrain --online", "env": spec.name, "steps": pcfg.online.steps,
+                  "queries": pcfg.query.budget, "labels_used": result["labels_used"], "seed": pcfg.seed,
+                  "oracle": to_dict(pcfg.oracle), "agent": to_dict(pcfg.agent)}
+    save_ensemble_state(out, saved["state"], env=spec.name, obs_dim=spec.obs_dim, act_dim=spec.act_dim,
+                        reward_cfg=pcfg.reward, provenance=provenance)
+    if saved["prefs"] is not None:
+        save_preferences(out / "d_orig.npz", saved["prefs"])
+    if saved["trajs"]:
+        meta = {"env": spec.name, "source": "replay buffer of flora pretrain --online", "steps": pcfg.online.steps,
+                "seed": pcfg.seed, "policy": "sac"}
+        SegmentBank.from_trajectories(saved["trajs"], meta).save(out / "bank.npz")
+    (out / "pretrain.json").write_text(json.dumps(result, default=float))
+    return result
+
+
+def psi0_online_dir(cfg: TrialConfig, roles: RoleFactory | None = None, progress: bool = False) -> Path:
+    """ψ0 for an online trial with an empty ``psi0.path``: pretrained once, then cached by content hash."""
+    pcfg = pretrain_config(cfg)
+    key = cache.key_of("psi0-online", to_dict(pcfg))
+    return cache.cached_dir("psi0-online", key, lambda tmp: pretrain_online(cfg, tmp, roles, None, progress))
+
+
+def with_psi0(cfg: TrialConfig, path: Path) -> TrialConfig:
+    return replace(cfg, psi0=replace(cfg.psi0, path=str(path)))
