@@ -197,6 +197,8 @@ class OnlineTrial:
             return self.agent.update(batch)
         if self.learned and self.buffer.total - self.buffer.labelled >= c.online.label_every:
             self.buffer.set_rewards(self._infer(self.buffer.pending_inputs()))
+        if self.buffer.ready == 0:  # resumed without a stored buffer: wait for the first labelled block
+            return None
         return self.agent.update(self.buffer.sample(self.agent.p.batch, self.batch_gen))
 
     # ------------------------------------------------------------------ evaluation

@@ -35,7 +35,7 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     args = ["sweep", "run", str(path), "--smoke", "--inline", "--storage", f"sqlite:///{tmp_path}/optuna.db",
             "--tracking-uri", f"sqlite:///{tmp_path}/mlflow.db"]
     online = spec.get("mode") == "online"
-    if online and "psi0" in spec.get("base", {}):
+    if online and "path" in spec.get("base", {}).get("psi0", {}):
         args += ["--set", f"psi0.path={REFERENCE}"]  # the authors' walker checkpoint, wherever shared/ is
     shutil.copy(mlflow_template, tmp_path / "mlflow.db")
     assert main(args) == 0, capsys.readouterr().err[-3000:]
@@ -46,10 +46,20 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
     _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online)
+    if online:  # issue #7 on the online tier: the report draws the eval curves from this real sweep
+        from dashboards.report import build_report
+
+        rep = build_report(name, tmp_path / "report", f"sqlite:///{tmp_path}/mlflow.db",
+                           f"sqlite:///{tmp_path}/optuna.db")
+        assert "online" not in rep.skipped, rep.skipped
+        assert (tmp_path / "report" / "figures" / "online_returns.png").stat().st_size > 10_000
+        md = (tmp_path / "report" / "report.md").read_text()
+        assert "figures/online_returns.png" in md and "original return" in md
 
 
 def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False) -> None:
-    exp = client.get_experiment_by_name(f"flora/walker-walk/{name}")
+    env = "multi" if "env.name" in spec["parameters"] else "walker-walk"  # orchestration.md §5.2
+    exp = client.get_experiment_by_name(f"flora/{env}/{name}")
     assert exp is not None
     (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
     assert parent.info.run_name == f"sweep:{name}" and parent.info.status == "FINISHED"
