@@ -149,3 +149,12 @@ def test_pretrain_online_writes_psi0_d_orig_and_a_bank(tmp_path):
     x = np.concatenate([bank.obs[:5], bank.act[:5]], 1)
     assert np.all(np.abs(ens.predict(x)) < 1.0)
     assert main(argv) == 2  # --out now exists and is not empty
+
+
+def test_metaworld_trial_reports_success_rate():
+    cfg = trial_config({"mode": "online", "env": {"name": "button-press"}, "agent": {"hidden": 32, "batch": 32},
+                        "online": {"reward": "original", "steps": 700, "seed_steps": 300, "eval_every": 700,
+                                   "eval_episodes": 2}})
+    r = run_online_trial(cfg)
+    assert r["metrics"]["eval/success_rate"] in (0.0, 50.0, 100.0)  # percent of episodes that ever succeeded
+    assert [c["step"] for c in r["curve"]] == [700]
