@@ -54,7 +54,8 @@ class StepMeans:
     """Per-round metrics of a trial's replicates -> one mean dict per step, once every seed reported it.
 
     ``add(key, step, metrics)`` returns the mean over the ``n`` replicates (metrics all of them have)
-    when ``key`` was the last one missing at ``step``, else None.
+    when ``key`` was the last one missing at ``step``, else None. Contract: a replicate reports at most
+    one record per step (the online trial merges its feedback, eval and episode metrics of a step).
     """
 
     def __init__(self, n: int):

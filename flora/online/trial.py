@@ -274,12 +274,16 @@ class OnlineTrial:
             obs, _ = self.env.reset(seed=child_seed(c.seed, "train-env", self.episode))
             self._ep_orig = self._ep_style = 0.0
             done = False
+            # One record per step: the sweep controller averages replicates per (step, record), so a
+            # second log at the same step would replace the first (sweeps.report.StepMeans).
+            record: dict[str, float] = {}
             while not done and self.step < c.online.steps:
                 obs, done = self._env_step(obs)
                 self.step += 1
                 bar.update(1)
+                record = {}
                 if self.rounds_done < len(self.schedule) and self.step >= self.schedule[self.rounds_done]:
-                    self.sink.log(self._feedback(), step=self.step)
+                    record.update(self._feedback())
                 m = self._update()
                 if m:
                     for k, v in m.items():
@@ -288,14 +292,16 @@ class OnlineTrial:
                 if self.step % c.online.eval_every == 0 or self.step == c.online.steps:
                     ev = self._evaluate()
                     self.curve.append({"step": float(self.step), **ev})
-                    self.sink.log(ev, step=self.step)
+                    record.update(ev)
                     bar.set_postfix(ret=f"{ev['eval/original_return']:.0f}", style=f"{ev['eval/style_return']:.0f}")
+                if record and not (done or self.step >= c.online.steps):
+                    self.sink.log(record, step=self.step)  # else it joins the episode's record below
             train = {"train/original_return": self._ep_orig, "train/style_return": self._ep_style,
                      "train/episode": float(self.episode)}
             if n_acc:
                 train.update({k: v / n_acc for k, v in sac_acc.items()})
             sac_acc, n_acc = {}, 0
-            self.sink.log(train, step=self.step)
+            self.sink.log({**record, **train}, step=self.step)
             self.episode += 1
             # checkpoints at episode boundaries only: a resumed run starts a fresh, seeded episode
             if self.run_dir is not None and (self.step >= next_ckpt or self.step >= c.online.steps):

@@ -54,6 +54,7 @@ def test_online_trial_spends_the_budget_and_logs_curves():
     assert steps["pref/labels_used"] == [500, 800, 1100]
     labels = [m["pref/labels_used"] for s, m in sink.records if "pref/labels_used" in m]
     assert labels == [2, 4, 6]
+    assert len({s for s, _ in sink.records}) == len(sink.records)  # one record per step (sweeps.report.StepMeans)
     assert all(abs(c["eval/style_return"]) <= 1000.0 for c in r["curve"])  # cos(pitch) per step
 
 
