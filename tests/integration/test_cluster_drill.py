@@ -42,7 +42,9 @@ COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 SPEC = ROOT / "sweeps" / "quickstart.yaml"
 # The submitter's command, on loopback: smoke-sized, one trial at a time so each fault hits one trial.
-DRILL_BUDGET_S = 420  # every wait of the drill ends by then (typical run: 130-170 s on 2 loaded cores)
+# every wait of the drill ends by then (typical run: 130-170 s on 2 loaded cores; 420 s ran out once
+# with the host stealing 70 % of the CPU)
+DRILL_BUDGET_S = 560
 ENTRYPOINT = ["flora", "sweep", "run", str(SPEC), "--smoke", "--max-concurrency", "1"]
 
 
@@ -225,6 +227,7 @@ def test_compose_config_validates():
 # ---------------------------------------------------------------------------------------------- drill
 @pytest.mark.ray
 @pytest.mark.slow
+@pytest.mark.timeout(DRILL_BUDGET_S + 120)  # teardown after the budget: stop jobs, nodes and the server
 def test_cluster_drill(tmp_path):
     psycopg2 = pytest.importorskip("psycopg2")
     optuna = pytest.importorskip("optuna")
