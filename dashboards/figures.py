@@ -133,10 +133,13 @@ def _seed_curve(t, key: str):
 
 def draw_online(trials, objective, out: Path) -> list[Figure] | str:
     """Online tier (issue #6): eval returns vs env steps, from the runs' metric histories (seed means)."""
-    keys = [k for k in ONLINE_METRICS if any(t.histories.get(k) for t in trials)]
+    def has(t, k: str) -> bool:  # a logged history, or per-seed curves in the result artifacts
+        return bool(t.histories.get(k)) or _seed_curve(t, k) is not None
+
+    keys = [k for k in ONLINE_METRICS if any(has(t, k) for t in trials)]
     if not keys:
         return NO_ONLINE
-    cells = best_per([t for t in trials if any(t.histories.get(k) for k in keys)],
+    cells = best_per([t for t in trials if any(has(t, k) for k in keys)],
                      lambda t: (t.env, t.method, t.budget), objective)
     envs = sorted({e for e, _, _ in cells})
     budgets = sorted({b or 0 for _, _, b in cells})
