@@ -28,7 +28,6 @@ def test_only_labelled_rows_are_sampled():
     x = buf.pending_inputs()
     assert x.shape == (30, 5)
     buf.set_rewards(x[:, 0] * 2)
-    fill_more = ReplayBuffer  # noqa: F841 (readability)
     for i in range(30, 35):
         buf.add(np.full(3, i, np.float32), np.zeros(2, np.float32), np.zeros(3, np.float32), False, 0.0, [0, 0], 3, i - 30)
     assert buf.ready == 30 and buf.total == 35
