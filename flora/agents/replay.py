@@ -126,12 +126,12 @@ class ReplayBuffer:
         return {"obs": self.obs[idx], "act": self.act[idx], "reward": self.reward[idx],
                 "next_obs": self.next_obs[idx], "not_done": self.not_done[idx]}
 
-    def sample_obs(self, batch: int, gen: torch.Generator) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """A batch plus its row indices (the state-entropy reward needs the rows themselves)."""
-        n = self.size
-        idx = torch.randint(0, n, (batch,), generator=gen)
-        return ({"obs": self.obs[idx], "act": self.act[idx], "next_obs": self.next_obs[idx],
-                 "not_done": self.not_done[idx]}, idx)
+    def sample_any(self, batch: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        """A uniform batch of *stored* rows, labelled or not, without rewards: PEBBLE's unsupervised phase
+        computes its own (state entropy) for them."""
+        idx = torch.randint(0, self.size, (batch,), generator=gen)
+        return {"obs": self.obs[idx], "act": self.act[idx], "next_obs": self.next_obs[idx],
+                "not_done": self.not_done[idx]}
 
     # ------------------------------------------------------------------ preference queries
     def episodes(self) -> list[tuple[int, int, int]]:
@@ -167,19 +167,18 @@ class ReplayBuffer:
                                        self.styles[r, self.style_col].numpy(), ids, start))
         return PairBatch(*halves)
 
-    def trajectories(self, every: int = 1) -> list:
-        """Stored *complete* episodes (every ``every``-th, oldest first) as :class:`flora.types.Trajectory`:
-        what a segment bank is built from (``flora pretrain --online``)."""
+    def trajectories(self) -> list:
+        """Stored *complete* episodes, oldest first, as :class:`flora.types.Trajectory`: what a segment bank
+        is built from (``flora pretrain --online``)."""
         from flora.types import Trajectory
 
-        out = []
         eps = self.episodes()
-        lengths = [n for _, _, n in eps]
-        full = max(lengths) if lengths else 0
-        for k, (_, first, n) in enumerate(eps):
-            if n < full or k % every:
+        full = max((n for _, _, n in eps), default=0)
+        out = []
+        for _, first, n in eps:
+            if n < full:
                 continue
-            r = torch.from_numpy(self._rows(first, first + n) % self.capacity)
+            r = torch.from_numpy(self._rows(first, first + n))
             out.append(Trajectory(self.obs[r].numpy(), self.next_obs[r].numpy(), self.act[r].numpy(),
                                   self.original[r].numpy(),
                                   {name: self.styles[r, j].numpy() for j, name in enumerate(self.style_names)},

@@ -163,12 +163,6 @@ class SAC:
             a = torch.tanh(mu + log_std.exp() * torch.randn(mu.shape, generator=self.gen))
         return a[0].numpy().astype(np.float32)
 
-    @torch.no_grad()
-    def act_batch(self, obs: np.ndarray) -> np.ndarray:
-        """Deterministic actions for (N, D_o) observations (evaluation workers)."""
-        mu, _ = self._policy(torch.as_tensor(obs, dtype=torch.float32))
-        return torch.tanh(mu).numpy()
-
     # ------------------------------------------------------------------ learning
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         obs, act, rew = batch["obs"], batch["act"], batch["reward"]

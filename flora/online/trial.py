@@ -190,7 +190,7 @@ class OnlineTrial:
         if self.learned and not self.fit_done:
             if c.online.unsup_steps == 0:
                 return None
-            batch, _ = self.buffer.sample_obs(self.agent.p.batch, self.batch_gen)
+            batch = self.buffer.sample_any(self.agent.p.batch, self.batch_gen)
             r = knn_distance(batch["obs"], self.buffer.obs[:self.buffer.size], k=c.online.knn_k)
             self.ent_stats.update(r)
             batch["reward"] = r / max(self.ent_stats.std, 1e-8)
