@@ -27,15 +27,16 @@ WORKDIR /app
 
 # Dependencies first, in their own layer: it is rebuilt only when pyproject.toml changes.
 COPY pyproject.toml README.md ./
-RUN for p in flora orchestration sweeps dashboards; do mkdir -p "$p" && touch "$p/__init__.py"; done \
-    && pip install . "optuna-dashboard==0.21.*" \
+RUN for p in flora orchestration sweeps dashboards flora_cli; do mkdir -p "$p" && touch "$p/__init__.py"; done \
+    && pip install ".[all]" "optuna-dashboard==0.21.*" \
     && pip uninstall -y flora-rl \
-    && rm -rf flora orchestration sweeps dashboards build
+    && rm -rf flora orchestration sweeps dashboards flora_cli build
 
 COPY flora ./flora
 COPY orchestration ./orchestration
 COPY sweeps ./sweeps
 COPY dashboards ./dashboards
+COPY flora_cli ./flora_cli
 # the compose submitter's entrypoint (docker-compose.yml): `ray job submit` without a shell
 COPY docker/submit.py ./docker/submit.py
 # The image must hold what docker-compose.yml runs: ray[default] 2.61 (Jobs API, dashboard), the

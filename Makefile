@@ -21,11 +21,15 @@ install: $(STAMP)
 demo: install
 	$(BIN)/flora demo
 
+# The layers contract and the type check first: seconds, and a broken layering fails before the 15-minute suite.
 test: install
+	$(BIN)/lint-imports
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -rs tests
 
+# The fast tier: the core's unit tests without the end-to-end MuJoCo trials (`make test` runs those too).
 test-unit: install
-	$(BIN)/python -m pytest -q -rs tests/unit
+	$(BIN)/python -m pytest -q -rs -m "not e2e" tests/unit
 
 bench: install
 	$(BIN)/python bench/envs.py

@@ -1,4 +1,4 @@
-"""Online-agent benchmarks (issue #6): every ratio is against a baseline measured in the SAME run.
+"""Online-agent benchmarks: every ratio is against a baseline measured in the SAME run.
 
   (a) full training loop, env steps/s after the seed phase, on cheetah-run: flora's own loop
       (``OnlineTrial``, ``online.reward: original``, CPU preset 256x2 nets, batch 256, one SAC update per

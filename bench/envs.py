@@ -1,4 +1,4 @@
-"""Env step throughput: flora's wrapper vs the library's own step vs raw ``mujoco.mj_step`` (issue #2).
+"""Env step throughput: flora's wrapper vs the library's own step vs raw ``mujoco.mj_step``.
 
 For each task, three loops over the same pre-drawn uniform actions in [-1, 1]:
 
@@ -13,7 +13,7 @@ Only steps are timed (episode resets happen outside the clock). Block k of every
 from ``reset(seed=k)``, so (a) and (b) integrate the very same trajectories (contacts, and thus
 solver cost, depend on the state) and (c) starts from the same states. Phases are interleaved for
 ``--repeats`` rounds and the fastest round of each is reported, which is the least noisy
-statistic on a shared machine. Target (issue #2): flora / library <= 1.3.
+statistic on a shared machine. Target: flora / library <= 1.3 (the wrapper must stay cheap next to the physics).
 
 Run: ``.venv/bin/python bench/envs.py [--steps N] [--repeats R] [--envs a,b]``
 """

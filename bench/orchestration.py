@@ -1,4 +1,4 @@
-"""Ray orchestration overhead, in one run (issue #4, item 7).
+"""Ray orchestration overhead, in one run.
 
 1. **Ray vs inline**: the same offline trial (default sizes, ``--budget`` 100) with bank and ψ0
    already cached, once inline and once through :class:`orchestration.ray_executor.RayExecutor`.

@@ -2,8 +2,8 @@
 
   (a) relabelling N transitions (walker dims, 3 members): our ``RewardEnsemble.predict`` (fp32 at two chunk
       sizes, bf16 autocast) vs the reference's loop (200-row chunks, one call per member, autograd on;
-      algorithms.md §4 "relabel_with_predictor", §9.13). Target >= 4x. Plus the accuracy cost of bf16:
-      max/mean |Δr| vs fp32 and the fraction of 50-step segment-pair preferences that flip.
+      B-Pref's ``relabel_with_predictor``, docs/reference-notes.md, 'Reward model'). Target >= 4x. Plus the
+      accuracy cost of bf16: max/mean |Δr| vs fp32 and the fraction of 50-step segment-pair preferences that flip.
   (b) inference with merged LoRA vs ψ0 (target <= 1.05x) and with unmerged LoRA vs ψ0.
   (c) Bradley-Terry training steps/s, fp32 vs bf16 autocast (128 pairs x 50 steps, per-member batches),
       for LoRA r=16 and full fine-tuning; the cosine between the fp32 and bf16 gradients; and the wall time of
@@ -346,7 +346,7 @@ def bench_trial(args: argparse.Namespace, ens: RewardEnsemble) -> None:
         return run_offline_trial(trial_config(**{"query.budget": 100, "reward.bf16": bf16}))
 
     trial(True), trial(False)  # warm the cache (bank, both ψ0s, ψ0 metrics)
-    cmd = [sys.executable, "-m", "flora.cli", "adapt", "--env", "walker", "--method", "flora", "--budget", "100"]
+    cmd = [sys.executable, "-m", "flora_cli", "adapt", "--env", "walker", "--method", "flora", "--budget", "100"]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True, cwd=Path.cwd())
     record("e/trial_cli_wall_s", time.perf_counter() - t0, "{:.1f} s  (flora adapt, fresh process, warm cache)")

@@ -1,4 +1,4 @@
-"""Sweep controller + logging overhead as a % of trial time, on quickstart-sized trials (issue #5, item 7).
+"""Sweep controller + logging overhead as a % of trial time, on quickstart-sized trials.
 
 One run: the controller drives ``--trials`` real offline trials of a spec (default sweeps/quickstart.yaml)
 through the InlineExecutor against fresh sqlite stores (Optuna + MLflow, the default deployment), and

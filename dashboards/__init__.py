@@ -1,1 +1,1 @@
-"""Reports and figures built from MLflow and Optuna stores (issue #7)."""
+"""Reports and figures built from MLflow and Optuna stores."""

@@ -1,8 +1,8 @@
-"""``flora report SWEEP --out DIR`` (issue #7, item 1).
+"""``flora report SWEEP --out DIR``.
 
-``flora/cli.py`` calls :func:`add_report_parser` on its subparsers. mlflow, optuna, matplotlib and
+``flora_cli/main.py`` calls :func:`add_report_parser` on its subparsers. mlflow, optuna, matplotlib and
 scikit-learn are imported inside the handler only, so ``flora --help`` stays fast. ``python -m
-dashboards.cli report SWEEP --out DIR`` works without flora/cli.py.
+dashboards.cli report SWEEP --out DIR`` works without flora_cli.
 
 Exit codes: 0 when a report was written, including for an empty or unknown sweep (the page says so:
 a report of "nothing yet" is an answer, not an error); 2 for bad input (``--out`` is a file).

@@ -132,7 +132,7 @@ def _seed_curve(t, key: str):
 
 
 def draw_online(trials, objective, out: Path) -> list[Figure] | str:
-    """Online tier (issue #6): eval returns vs env steps, from the runs' metric histories (seed means)."""
+    """Online tier: eval returns vs env steps, from the runs' metric histories (seed means)."""
     def has(t, k: str) -> bool:  # a logged history, or per-seed curves in the result artifacts
         return bool(t.histories.get(k)) or _seed_curve(t, k) is not None
 
@@ -177,6 +177,7 @@ def _ablation(trials, objective, out: Path, name: str, x_of: Callable[[Any], flo
     lora = [t for t in trials if t.lora and x_of(t) is not None]
     cells = best_per(lora, lambda t: (*line_of(t), x_of(t)), objective)
     lines: dict[tuple, list] = {}
+    key: Any  # a cell's key tuple in this loop, a metric name further down
     for key, t in cells.items():
         lines.setdefault(key[:-1], []).append((key[-1], t))
     lines = {k: sorted(v) for k, v in lines.items() if len(v) >= 2}

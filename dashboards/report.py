@@ -1,7 +1,7 @@
-"""``flora report``: one sweep's MLflow runs (and its Optuna study) -> ``index.html`` + ``report.md`` + PNGs (issue #7).
+"""``flora report``: one sweep's MLflow runs (and its Optuna study) -> ``index.html`` + ``report.md`` + PNGs.
 
-Reads the layout of orchestration/tracking.py (orchestration.md §5.2): the parent run ``sweep:<name>``
-(tag ``flora.kind=sweep``, ``optuna.study_name``, ``flora.metrics``, ``flora.directions``,
+Reads the layout of orchestration/tracking.py (docs/reference-notes.md, 'MLflow layout'): the parent run
+``sweep:<name>`` (tag ``flora.kind=sweep``, ``optuna.study_name``, ``flora.metrics``, ``flora.directions``,
 ``flora.run_cap``), its child runs (tags method/adapter/scheme/rank/alpha/budget/env/seed,
 ``optuna.trial_number``, ``flora.state``, ``flora.pareto``; ``final/*`` and ``psi0/*`` metrics), and each
 replicate's full trial result, the child-run artifact ``results/seed<k>.json`` (flora/trial.py). Per-seed
@@ -25,10 +25,11 @@ from pathlib import Path
 from typing import Any
 
 from dashboards.tables import ONLINE_METRICS, TrialRecord, number
+from orchestration import store_layout as layout
 
 PARENT_TAG = "mlflow.parentRunId"  # what orchestration.tracking writes (MLflow's own nesting tag)
-DEFAULT_TRACKING_URI, DEFAULT_STORAGE = "sqlite:///mlflow.db", "sqlite:///.flora/optuna.db"
-TRACKING_ENV, STORAGE_ENV = "MLFLOW_TRACKING_URI", "FLORA_OPTUNA_STORAGE"
+DEFAULT_TRACKING_URI, DEFAULT_STORAGE = layout.DEFAULT_TRACKING_URI, layout.DEFAULT_STORAGE
+TRACKING_ENV, STORAGE_ENV = layout.TRACKING_ENV, layout.STORAGE_ENV
 DIAL_KEYS = ("dial/pref_acc/original", "dial/pref_acc/target")
 
 
@@ -72,7 +73,7 @@ class SweepData:
         done = states.pop("COMPLETE", 0)
         total = self.run_cap if self.run_cap is not None else done + sum(states.values())
         names = {"FAIL": "FAILED", "KILLED": "FAILED"}
-        rest = Counter()
+        rest: Counter[str] = Counter()
         for k, v in states.items():
             rest[names.get(k, k)] += v
         order = ["PRUNED", "RUNNING", "WAITING", "FAILED"]
@@ -115,15 +116,15 @@ def load_sweep(name: str, tracking_uri: str, storage: str | None, storage_explic
     tags = data.parent.data.tags
     data.experiment_id = data.parent.info.experiment_id
     data.experiment_name = client.get_experiment(data.experiment_id).name
-    data.metric_names = data.metric_names or [m for m in tags.get("flora.metrics", "").split(",") if m]
-    data.directions = data.directions or [d for d in tags.get("flora.directions", "").split(",") if d]
-    data.run_cap = number(tags.get("flora.run_cap"), int)
+    data.metric_names = data.metric_names or [m for m in tags.get(layout.METRICS, "").split(",") if m]
+    data.directions = data.directions or [d for d in tags.get(layout.DIRECTIONS, "").split(",") if d]
+    data.run_cap = number(tags.get(layout.RUN_CAP), int)
     data.spec = _parent_spec(client, data.parent.info.run_id)
     runs = _children(client, data.experiment_id, data.parent.info.run_id)
     data.trials = [_record(client, r) for r in runs]
     _fill_reused(data.trials)
     if study is None:
-        data.pareto = {t.number for t in data.trials if t.tags.get("flora.pareto") == "true"}
+        data.pareto = {t.number for t in data.trials if t.tags.get(layout.PARETO) == "true"}
     lacking = [t.number for t in data.complete if not t.results]
     if lacking:
         data.notes.append(f"no per-seed result artifacts (results/seed<k>.json) for trial(s) "
@@ -148,6 +149,7 @@ def _load_study(data: SweepData, name: str, storage: str | None, explicit: bool)
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    st: optuna.storages.BaseStorage
     try:
         if storage.startswith("journal://"):
             from optuna.storages.journal import JournalFileBackend
@@ -165,7 +167,7 @@ def _load_study(data: SweepData, name: str, storage: str | None, explicit: bool)
         return None
     trials = study.get_trials(deepcopy=False)
     # Withdrawn trials (sweeps/controller.py) were never run: they are not failures.
-    data.optuna_states = Counter(t.state.name for t in trials if not t.user_attrs.get("flora.withdrawn"))
+    data.optuna_states = Counter(t.state.name for t in trials if not t.user_attrs.get(layout.WITHDRAWN))
     data.directions = [d.name.lower() for d in study.directions]
     data.metric_names = list(study.metric_names or [])
     if any(t.state.name == "COMPLETE" for t in trials):
@@ -226,7 +228,7 @@ def _record(client, run) -> TrialRecord:
                       run.info.status, dict(run.data.tags), dict(run.data.metrics))
     if rec.state == "COMPLETE":
         rec.results = _results(client, rec.run_id)
-        wanted = [k for k in ONLINE_METRICS if k in rec.metrics]  # curves vs env steps (online tier, issue #6)
+        wanted = [k for k in ONLINE_METRICS if k in rec.metrics]  # curves vs env steps (online tier)
         if not any(r.get("alpha_dial") for r in rec.results):
             wanted += [k for k in DIAL_KEYS if k in rec.metrics]  # the dial from its logged seed means
         for k in wanted:
@@ -254,7 +256,7 @@ def _fill_reused(trials: list[TrialRecord]) -> None:
     its own; it shares its source's (same seeds, same numbers)."""
     by_number = {t.number: t for t in trials}
     for t in trials:
-        src = by_number.get(number(t.tags.get("flora.reused_from"), int))
+        src = by_number.get(number(t.tags.get(layout.REUSED_FROM), int))
         if src is not None and not t.results:
             t.results = src.results
 

@@ -1,4 +1,4 @@
-"""``flora report-runs RUN_DIR... --out DIR``: curves of `flora train` runs that are not in a sweep (issue #6/#7).
+"""``flora report-runs RUN_DIR... --out DIR``: curves of `flora train` runs that are not in a sweep.
 
 Each RUN_DIR holds the ``result.json`` written by ``flora train``. Runs are grouped by method (SAC on
 the true reward shows as ``sac/original``); per group and evaluation metric the figure draws the mean

@@ -1,4 +1,4 @@
-"""Trial records, seed statistics, config selection and the report's tables (issue #7, item 1).
+"""Trial records, seed statistics, config selection and the report's tables.
 
 :class:`TrialRecord` is one child run as the report sees it (tags, latest metrics, the per-seed trial
 results); ``stat(key)`` gives mean ± standard error over seeds. This module imports neither MLflow nor
@@ -16,6 +16,7 @@ import html
 import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Sequence
+from orchestration import store_layout as layout
 
 # The paper's order of methods (FLoRA first, then the baselines); anything else follows alphabetically.
 METHOD_ORDER = ("flora", "finetune", "surf", "flora+surf", "cotrain")
@@ -23,7 +24,7 @@ OFFLINE_COLUMNS = (("pref_acc/original", "original acc."), ("pref_acc/target", "
                    ("retention", "retention"))
 ONLINE_COLUMNS = (("eval/original_return", "original return"), ("eval/style_return", "style return"),
                   ("eval/success_rate", "success rate"))
-ONLINE_METRICS = tuple(k for k, _ in ONLINE_COLUMNS)  # the online tier's metrics (issue #6), step = env steps
+ONLINE_METRICS = tuple(k for k, _ in ONLINE_COLUMNS)  # the online tier's metrics, step = env steps
 EPIC_KINDS = ("original", "target", "style")
 
 
@@ -77,10 +78,10 @@ class TrialRecord:
     results: list[dict] = field(default_factory=list)
     histories: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
 
-    state = property(lambda self: self.tags.get("flora.state") or self.status)
+    state = property(lambda self: self.tags.get(layout.STATE) or self.status)
     method = property(lambda self: self.tags.get("method", "?"))
     env = property(lambda self: self.tags.get("env", "?"))
-    error = property(lambda self: self.tags.get("flora.error", "")[:300])
+    error = property(lambda self: self.tags.get(layout.ERROR, "")[:300])
     lora = property(lambda self: self.tags.get("adapter") == "lora")
 
     @property

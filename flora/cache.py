@@ -38,7 +38,8 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
 
 
 def cache_root() -> Path:
-    return Path(os.environ.get("FLORA_CACHE", ".flora/cache")).resolve()
+    # an empty FLORA_CACHE means unset, as for most tools: Path("") would be the working directory itself
+    return Path(os.environ.get("FLORA_CACHE") or ".flora/cache").resolve()
 
 
 def key_of(*parts: Any) -> str:
@@ -85,7 +86,7 @@ def verify_sums(directory: Path) -> None:
             raise DataError(f"{path}: sha256 does not match {SUMS} (truncated or modified); {fix}")
 
 
-def cached_dir(kind: str, key: str, build: Callable[[Path], None]) -> Path:
+def cached_dir(kind: str, key: str, build: Callable[[Path], object]) -> Path:
     """Directory ``kind/key``, its checksums verified; ``build(tmp_dir)`` fills it on a miss."""
     final = cache_root() / kind / key
     if final.is_dir():
@@ -111,7 +112,7 @@ def cached_dir(kind: str, key: str, build: Callable[[Path], None]) -> Path:
     return final
 
 
-def cached_file(kind: str, key: str, suffix: str, build: Callable[[Path], None]) -> Path:
+def cached_file(kind: str, key: str, suffix: str, build: Callable[[Path], object]) -> Path:
     """Path of the file of cache entry ``kind/key`` (``<key><suffix>``, checksums verified);
     ``build(path)`` writes it on a miss."""
     name = f"{key}{suffix}"

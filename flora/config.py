@@ -1,4 +1,4 @@
-"""Typed, validated trial configuration (style rule 5).
+"""Typed, validated trial configuration.
 
 Every field is validated at construction; YAML files, ``--set key=value`` overrides and sweep
 ``parameters`` all name the same fields by dotted path (``adapter.rank``, ``query.budget``), so
@@ -16,13 +16,13 @@ import dataclasses
 import types
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence, cast
 
 from flora import bounds
 from flora.errors import ConfigError
 
 # ---------------------------------------------------------------------------------------------
-# Methods = (adapter, scheme) pairs (issue #3, item 5). Any other pair may be given explicitly.
+# Methods = (adapter, scheme) pairs (docs/paper-to-code.md). Any other pair may be given explicitly.
 METHODS: dict[str, tuple[str, str]] = {
     "flora": ("lora", "supervised"),
     "finetune": ("full", "supervised"),
@@ -83,7 +83,7 @@ class BankConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """The reward ensemble (reference architecture, algorithms.md §1) and its optimiser."""
+    """The reward ensemble (reference architecture, docs/reference-notes.md, 'Reward model') and its optimiser."""
 
     ensemble: int = 3
     hidden: int = 256
@@ -199,7 +199,7 @@ class QueryConfig:
 
 @dataclass(frozen=True)
 class OracleConfig:
-    """The B-Pref scripted teacher (algorithms.md §2.1). Defaults = FLoRA's "mistake" teacher."""
+    """The B-Pref scripted teacher (docs/reference-notes.md, 'Scripted teacher'); defaults: FLoRA's "mistake"."""
 
     beta: float = -1.0  # <= 0: rational; > 0: Bradley-Terry sampling with this inverse temperature
     gamma: float = 1.0  # myopia; the most recent step has weight 1
@@ -231,7 +231,7 @@ class Psi0Config:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Ground-truth evaluation on held-out bank segments (issue #3, item 8)."""
+    """Ground-truth evaluation on held-out bank segments (docs/metrics.md)."""
 
     pairs: int = 1000  # held-out segment pairs for preference accuracy (s.e. of an accuracy <= 1.6 points)
     epic_transitions: int = 2048  # coverage samples for EPIC
@@ -291,7 +291,7 @@ TRAIN_REWARDS = ("learned", "original", "target")
 
 @dataclass(frozen=True)
 class AgentConfig:
-    """The SAC agent of online trials (algorithms.md §4). Size fields at 0 take the preset's value."""
+    """The SAC agent of online trials (docs/reference-notes.md, 'SAC'). Size fields at 0 take the preset's value."""
 
     preset: str = "cpu"  # cpu | paper | authors, resolved per suite (AGENT_PRESETS)
     hidden: int = 0
@@ -331,7 +331,7 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    """Online trials (issue #6): PEBBLE + FLoRA's Algorithm 1 on a live env."""
+    """Online trials: PEBBLE + FLoRA's Algorithm 1 on a live env."""
 
     steps: int = 100_000  # N env steps
     # What SAC trains on: learned = the adapted reward model (Algorithm 1); original = the task's own
@@ -459,6 +459,20 @@ class TrialConfig:
 
         return self.env.style or registry.spec(self.env.name).default_style
 
+    def unread_fields(self) -> frozenset[str]:
+        """Dotted fields the resolved method never reads: a full fine-tune ignores the LoRA shape
+        (``adapter.rank/alpha/targets``), ``scheme.surf_*`` reach only SURF and ``scheme.cotrain_weight`` only
+        co-training. The one statement of that rule: sweeps collapse grid points that differ only here into one
+        computation, and tracking tags and reports leave these fields out."""
+        out: set[str] = set()
+        if self.adapter_kind != "lora":
+            out |= {"adapter.rank", "adapter.alpha", "adapter.targets"}
+        for f in dataclasses.fields(self.scheme):
+            if (f.name.startswith("surf_") and self.scheme_kind != "surf") or \
+                    (f.name == "cotrain_weight" and self.scheme_kind != "cotrain"):
+                out.add(f"scheme.{f.name}")
+        return frozenset(out)
+
 
 # ---------------------------------------------------------------------------------------------
 # Dict <-> dataclass, with dotted-path errors.
@@ -553,12 +567,10 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
         if dataclasses.is_dataclass(tp):
             if not isinstance(v, Mapping):
                 raise ConfigError(f"{prefix}{f.name}", f"expected a mapping, got {v!r}")
-            kwargs[f.name] = from_dict(tp, v, f"{prefix}{f.name}.")
+            kwargs[f.name] = from_dict(cast(type, tp), v, f"{prefix}{f.name}.")  # a field's type hint: a class
         else:
             kwargs[f.name] = _coerce(v, tp, f"{prefix}{f.name}")
-    if prefix:
-        return cls(**kwargs)  # sub-configs are validated by the top-level __post_init__ with their prefix
-    return cls(**kwargs)
+    return cls(**kwargs)  # sub-configs are validated by the top-level __post_init__ with their prefix
 
 
 def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any]) -> dict[str, Any]:
@@ -573,6 +585,24 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any]) -> di
                 raise ConfigError(dotted, f"{p!r} is not a section")
             node = nxt
         node[parts[-1]] = value
+    return out
+
+
+def parse_sets(items: Sequence[str] | None) -> dict[str, Any]:
+    """``--set key=value`` items as dotted overrides for :func:`apply_overrides`; each value is parsed as YAML by
+    flora's bounded loader (``3`` an int, ``[4, 8]`` a list, ``abc`` a string), and any failure is one ConfigError
+    naming the key."""
+    from flora.safe_yaml import load_text
+
+    out: dict[str, Any] = {}
+    for item in items or ():
+        if "=" not in item:
+            raise ConfigError(item, "--set takes key=value")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = load_text(v, f"--set value {v[:80]!r}")
+        except ConfigError as exc:
+            raise ConfigError(k.strip(), str(exc)) from None
     return out
 
 

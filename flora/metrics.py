@@ -1,4 +1,4 @@
-"""Metric sinks (style rule 9): an injected two-method interface that learners and trials log through.
+"""Metric sinks: an injected two-method interface that learners and trials log through.
 
 Core code never imports a tracking backend. MLflow (and Optuna pruning, which forwards to ``trial.report``) are
 further sinks written outside ``flora/``; :class:`FanoutSink` sends one stream to several of them.

@@ -1,30 +1,142 @@
-"""The roles a trial talks to, and how they are built (issue #4, item 1).
+"""The roles a trial talks to: their typed contracts, and how they are built.
 
-A trial (``flora.trial.TrialCoordinator``) never constructs its collaborators itself: it asks a
-:class:`RoleFactory` for them. :class:`InlineRoles` returns plain objects in this process; the Ray
-layer (``orchestration/``) returns actor proxies with the same methods. The specs below are frozen
-and picklable, so the same spec builds the same object on either side - that is what makes inline
-and Ray runs of one seed agree.
+A trial (``flora.trial.TrialCoordinator``, ``flora.online.trial.OnlineTrial``) never constructs its collaborators
+itself: it asks a :class:`RoleFactory` for them. :class:`InlineRoles` returns plain objects in this process; the
+Ray layer (``orchestration/``) returns remote handles that satisfy the same protocols. The specs below are frozen
+and picklable, so the same spec builds the same object on either side — that is what makes inline and Ray runs of
+one seed agree (acme's ``core.py`` role interfaces; RLlib's local vs remote workers).
 
-Role contracts (all data in and out is numpy / flora.types, never tensors):
+The fourth contract of Algorithm 1, where a feedback round's candidate pairs come from, is
+:class:`flora.loop.PairSource` (the offline bank, the online replay buffer).
 
-* env worker  - ``collect(steps, policy, seed) -> list[Trajectory]`` (flora.envs.worker.EnvWorker)
-* learner     - ``update(new: Preferences, unlabelled: PairBatch | None) -> dict[str, float]``,
-                ``reward(inputs (N, D)) -> (N,)``, ``member_probs(pairs) -> (M, B)``,
-                ``get_state()/set_state()``, ``trainable_params() -> int``, ``set_scale(m)``
-                (flora.rewards.learner.RewardLearner)
-* oracle      - ``label(pairs) -> PreferenceLabels``, ``set_thresholds(...)``, ``used``/``remaining``
-                (flora.preferences.oracle.ScriptedTeacher)
+All data in and out of a role is numpy arrays or the frozen dataclasses of :mod:`flora.types`, never tensors.
+Shapes: N rows of ``obs || act`` inputs (N, D) with D = obs_dim + act_dim; B pairs; M ensemble members.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Callable, Mapping, Protocol, Sequence
 
-from flora.config import OracleConfig, RewardConfig, AdapterConfig, SchemeConfig
+import numpy as np
+
+from flora.config import AdapterConfig, OracleConfig, RewardConfig, SchemeConfig
+from flora.preferences.oracle import PreferenceOracle
+from flora.types import PairBatch, Preferences, Trajectory
 
 
+# ----------------------------------------------------------------------------------------- contracts
+class EnvWorker(Protocol):
+    """One env process: rolls out behaviour policies and evaluates actors (``flora.envs.worker.EnvWorker``)."""
+
+    def collect(self, steps: int, policy: str, seed: int) -> Sequence[Trajectory]:
+        """``steps`` env steps of behaviour ``policy`` as consecutive episodes, physics and policy seeded from
+        ``seed`` alone (never from the worker), so any worker returns the same trajectories for one call."""
+        ...
+
+    def evaluate(self, actor: dict[str, np.ndarray], episodes: int, seed: int) -> Sequence[Trajectory]:
+        """``episodes`` whole episodes of the deterministic actor whose numpy weights are ``actor``."""
+        ...
+
+    def info(self) -> dict[str, Any]:
+        """Task facts of this worker: name, suite, obs_dim, act_dim, episode_len, styles."""
+        ...
+
+
+class WorkerGroup(Protocol):
+    """The env workers of one trial, called together (RLlib's ``foreach_worker``)."""
+
+    def __len__(self) -> int: ...
+
+    def foreach(self, method: str, calls: Sequence[tuple[int, tuple[Any, ...]]],
+                on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        """Run ``worker[i].method(*args)`` for every ``(i, args)`` of ``calls`` and return the results in the order
+        of ``calls``. Remote workers run all of them at once; ``on_result(k, result)`` is called for call k as
+        soon as its result is here (in order), e.g. to advance a progress bar."""
+        ...
+
+    def release(self) -> None:
+        """The trial is done with these workers (Ray kills their actors; inline closes the envs)."""
+        ...
+
+
+class RewardLearner(Protocol):
+    """ψ = ψ0 + adapter, its optimiser and the preferences of one trial (``flora.rewards.learner.RewardLearner``)."""
+
+    def update(self, new: Preferences | None, unlabelled: PairBatch | None = None) -> dict[str, float]:
+        """Add ``new`` labelled pairs (and SURF's ``unlabelled`` pool) and run one round of the training scheme;
+        returns the round's metrics (``reward/loss``, ``reward/train_acc``, ...)."""
+        ...
+
+    def reward(self, inputs: np.ndarray, *, bf16: bool = False) -> np.ndarray:
+        """Ensemble-mean reward (N,) float32 of ``inputs`` (N, D)."""
+        ...
+
+    def member_probs(self, pairs: PairBatch, *, chunk: int | None = None) -> np.ndarray:
+        """(M, B) float32: each member's Bradley-Terry probability that the second segment is preferred."""
+        ...
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """The adapter's trainable tensors as numpy arrays (ψ0 is frozen and never part of it)."""
+        ...
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None: ...
+
+    def resume(self, state: Mapping[str, np.ndarray], labelled: Preferences | None) -> None:
+        """Continue a checkpointed trial: adapter state and the labelled set so far."""
+        ...
+
+    def labelled_set(self) -> Preferences | None: ...
+
+    def trainable_params(self) -> int:
+        """Trainable parameters per ensemble member."""
+        ...
+
+    def set_scale(self, multiplier: float) -> None:
+        """Multiply the adapter's α/r by ``multiplier`` (the alpha dial; 1 restores it)."""
+        ...
+
+
+class Oracle(PreferenceOracle, Protocol):
+    """A preference oracle (``label``, ``used``, ``remaining``: :class:`flora.preferences.oracle.PreferenceOracle`)
+    whose B-Pref thresholds scale with the task (``flora.preferences.oracle.ScriptedTeacher``)."""
+
+    def set_thresholds(self, mean_original_episode_return: float, segment_len: int, episode_len: int) -> None: ...
+
+
+class RoleFactory(Protocol):
+    """Builds the roles of one trial. Implementations: :class:`InlineRoles` here, ``RayRoles`` in orchestration."""
+
+    def env_workers(self, specs: list[WorkerSpec]) -> WorkerGroup: ...
+
+    def learner(self, spec: LearnerSpec) -> RewardLearner: ...
+
+    def oracle(self, spec: OracleSpec) -> Oracle: ...
+
+    def release(self, role: Any) -> None:
+        """The trial is done with ``role`` (Ray kills the actor; inline drops it)."""
+        ...
+
+
+def contract_members(protocol: type) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(method names, property names) a role protocol declares, its bases included: what a remote handle of that
+    role forwards, and nothing else."""
+    methods: set[str] = set()
+    props: set[str] = set()
+    for cls in protocol.__mro__:
+        if cls in (object, Protocol) or not getattr(cls, "_is_protocol", False):
+            continue
+        for name, value in vars(cls).items():
+            if name.startswith("_"):
+                continue
+            if isinstance(value, property):
+                props.add(name)
+            elif callable(value):
+                methods.add(name)
+    return tuple(sorted(methods)), tuple(sorted(props))
+
+
+# --------------------------------------------------------------------------------------------- specs
 @dataclass(frozen=True)
 class LearnerSpec:
     """Everything needed to build a reward learner.
@@ -64,50 +176,67 @@ class WorkerSpec:
     worker_index: int
 
 
-def build_learner(spec: LearnerSpec):
+def build_learner(spec: LearnerSpec) -> RewardLearner:
     """Construct the RewardLearner described by ``spec`` in this process."""
     from flora.rewards.learner import build_learner_from_spec
 
     return build_learner_from_spec(spec)
 
 
-def build_oracle(spec: OracleSpec):
+def build_oracle(spec: OracleSpec) -> Oracle:
     from flora.preferences.oracle import ScriptedTeacher
     from flora.seeding import make_rng
 
     return ScriptedTeacher(spec.oracle, spec.budget, make_rng(spec.seed, "oracle"), style_weight=spec.style_weight)
 
 
-def build_worker(spec: WorkerSpec):
-    from flora.envs.worker import EnvWorker
+def build_worker(spec: WorkerSpec) -> EnvWorker:
+    from flora.envs.worker import EnvWorker as LocalEnvWorker
 
-    return EnvWorker(spec.env_name, spec.seed, spec.worker_index)
+    return LocalEnvWorker(spec.env_name, spec.seed, spec.worker_index)
 
 
-class RoleFactory(Protocol):
-    """Builds the roles of one trial. Implementations: InlineRoles here, RayRoles in orchestration."""
+# ------------------------------------------------------------------------------------------- inline
+class LocalWorkers:
+    """A :class:`WorkerGroup` of plain objects in this process: the calls run one after another."""
 
-    def env_workers(self, specs: list[WorkerSpec]) -> list[Any]: ...
+    def __init__(self, workers: Sequence[Any]):
+        self.workers = list(workers)
 
-    def learner(self, spec: LearnerSpec) -> Any: ...
+    def __len__(self) -> int:
+        return len(self.workers)
 
-    def oracle(self, spec: OracleSpec) -> Any: ...
+    def __getitem__(self, i: int) -> Any:
+        return self.workers[i]
 
-    def release(self, role: Any) -> None:
-        """The trial is done with ``role`` (Ray kills the actor; inline drops it)."""
+    def foreach(self, method: str, calls: Sequence[tuple[int, tuple[Any, ...]]],
+                on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        out = []
+        for k, (i, args) in enumerate(calls):
+            out.append(getattr(self.workers[i], method)(*args))
+            if on_result is not None:
+                on_result(k, out[-1])
+        return out
+
+    def release(self) -> None:
+        for w in self.workers:
+            close = getattr(w, "close", None)
+            if close is not None:
+                close()
 
 
 class InlineRoles:
     """Plain objects in this process: the single-process mode used by tests and `--executor inline`."""
 
-    def env_workers(self, specs: list[WorkerSpec]) -> list[Any]:
-        return [build_worker(s) for s in specs]
+    def env_workers(self, specs: list[WorkerSpec]) -> LocalWorkers:
+        return LocalWorkers([build_worker(s) for s in specs])
 
-    def learner(self, spec: LearnerSpec) -> Any:
+    def learner(self, spec: LearnerSpec) -> RewardLearner:
         return build_learner(spec)
 
-    def oracle(self, spec: OracleSpec) -> Any:
+    def oracle(self, spec: OracleSpec) -> Oracle:
         return build_oracle(spec)
 
     def release(self, role: Any) -> None:
-        return None
+        if isinstance(role, LocalWorkers):
+            role.release()

@@ -24,11 +24,14 @@ and whose message names the file and line.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterator
+from typing import TYPE_CHECKING, Any, Iterator
 
 import yaml
 
 from flora.errors import ConfigError
+
+if TYPE_CHECKING:
+    import os
 
 # The largest spec or config flora ships is ~4 KB; 128 KiB is 30x that, and parses in about a second with
 # PyYAML's pure-Python parser (which this loader subclasses, so that it behaves the same on every install).
@@ -165,7 +168,7 @@ def load_text(text: str, name: str = "<string>") -> Any:
             loader.dispose()
 
 
-def load_file(path: str | Path, what: str = "file") -> Any:
+def load_file(path: str | os.PathLike[str], what: str = "file") -> Any:
     """Read ``path`` (at most MAX_BYTES, UTF-8) and parse it with :func:`load_text`.
 
     ``what`` ("spec", "config") names the file in errors. Only MAX_BYTES + 1 bytes are ever read, so a
@@ -186,3 +189,19 @@ def load_file(path: str | Path, what: str = "file") -> Any:
         raise ConfigError("", f"{what} {p} is not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start}); "
                               "save it as UTF-8") from None
     return load_text(text, str(p))
+
+
+def read_mapping(path: str | Path, key: str) -> dict[str, Any]:
+    """A YAML file that must hold a mapping (a TrialConfig, a sweep's base), read by this bounded loader; every way
+    it can fail is one ConfigError naming ``key`` (the flag or argument that named the file) and the file."""
+    if not Path(path).exists():
+        raise ConfigError(key, f"{path} does not exist")
+    try:
+        data = load_file(path, "config")
+    except ConfigError as exc:
+        raise ConfigError(key, str(exc)) from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(key, f"{path} must hold a mapping of TrialConfig fields, got {type(data).__name__}")
+    return data

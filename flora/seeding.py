@@ -1,4 +1,4 @@
-"""Deterministic seed derivation (style rule 7: randomness is injected, never global).
+"""Deterministic seed derivation: randomness is injected, never global, so runs replay exactly.
 
 Every component gets its own stream derived from the trial's base seed and a path of keys, e.g.
 ``make_rng(seed, "oracle")`` or ``child_seed(seed, "env", worker_index)``. Derivation hashes a canonical encoding of

@@ -1,8 +1,10 @@
-"""The offline adaptation trial (issue #3, item 9): bank -> ψ0 -> style preferences -> adapted reward.
+"""The offline adaptation trial: bank -> ψ0 -> style preferences -> adapted reward.
 
 ``TrialCoordinator(cfg, roles, sink).run()`` returns the JSON-able result of one trial. It talks to
 its env workers, reward learner and oracle only through a :class:`flora.roles.RoleFactory`, so the
-same code runs in one process (InlineRoles) and on Ray (orchestration.RayRoles).
+same code runs in one process (InlineRoles) and on Ray (orchestration.RayRoles). Its feedback rounds are
+:class:`flora.loop.PreferenceLoop` rounds over pairs of the bank's training episodes; ψ0, when the config names
+none, comes from :func:`flora.pretrain.pretrain_psi0` (cached).
 
 What is shared across trials, and why: the bank, its train/held-out split, ψ0 and the evaluation
 sets depend on the bank and ψ0 configs only (never on ``cfg.seed``), so every method, rank, alpha
@@ -19,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from flora import cache
+from flora import cache, pretrain
 from flora.config import TrialConfig, to_dict
 from flora.envs import registry
-from flora.feedback import feedback_round, round_sizes
+from flora.loop import BankPairs, PreferenceLoop, round_sizes
 from flora.metrics import MetricSink, NullSink
 from flora.rewards.evaluation import relative_to_psi0
 from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory, WorkerSpec
@@ -73,8 +75,7 @@ class TrialCoordinator:
                 bank = collect_bank(self.spec.name, b.steps, b.policy, b.seed, workers=workers, progress=self.progress,
                                     agents=b.agents)
             finally:
-                for w in workers:
-                    self.roles.release(w)
+                self.roles.release(workers)
             bank.save(tmp)
 
         return cache.cached_file("banks", key, ".npz", build)
@@ -94,35 +95,7 @@ class TrialCoordinator:
         c = self.cfg
         key = cache.key_of("psi0", BANK_LAYOUT, bank.content_hash(), c.bank.holdout, c.psi0.queries, to_dict(c.reward),
                            to_dict(c.oracle), c.query.segment)
-        return cache.cached_dir("psi0", key, lambda tmp: self._pretrain(train, tmp))
-
-    def _pretrain(self, train, out: Path) -> None:
-        """ψ0 = the ensemble trained from scratch on ``psi0.queries`` original-reward labels (D_orig)."""
-        from flora.rewards.checkpoint import save_ensemble_state
-
-        c = self.cfg
-        streams = Streams(c.bank.seed, "psi0")  # never a trial's streams, even when seed == bank.seed
-        rng = streams.rng("queries")
-        learner = self.roles.learner(LearnerSpec("", self.in_dim, "full", "supervised", c.reward, c.adapter, c.scheme,
-                                                 c.query.segment, seed=streams.seed("learner"),
-                                                 threads=c.resources.learner_threads))
-        oracle = self.roles.oracle(OracleSpec(c.oracle, c.psi0.queries, streams.seed("teacher"), style_weight=0.0))
-        oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
-        prefs: list[Preferences] = []
-        for n in round_sizes(c.psi0.queries, max(1, min(5, c.psi0.queries))):
-            pairs = train.sample_pairs(n, c.query.segment, rng, self.style)
-            p = Preferences.from_labels(pairs, oracle.label(pairs))
-            if len(p):
-                learner.update(p, None)
-                prefs.append(p)
-        state = learner.get_state()
-        # D_orig in the manifest, so its sha256 is checked whenever a trial reads it
-        save_ensemble_state(out, state, env=self.spec.name, obs_dim=self.spec.obs_dim, act_dim=self.spec.act_dim,
-                            reward_cfg=c.reward, provenance={"bank": train.meta, "queries": c.psi0.queries,
-                                                             "oracle": to_dict(c.oracle), "seed": c.bank.seed},
-                            d_orig=Preferences.concat(prefs))
-        self.roles.release(learner)
-        self.roles.release(oracle)
+        return cache.cached_dir("psi0", key, lambda tmp: pretrain.pretrain_psi0(c, train, tmp, self.roles))
 
     def d_orig_path(self, psi0: Path, bank, train) -> Path:
         """ψ0's original-reward preferences (co-training's D_orig). A ψ0 flora pretrained stores the labels it was
@@ -140,7 +113,7 @@ class TrialCoordinator:
 
         def build(tmp: Path) -> None:
             streams = Streams(c.bank.seed, "d-orig")
-            oracle = self.roles.oracle(OracleSpec(c.oracle, c.psi0.queries, streams.seed("teacher"), style_weight=0.0))
+            oracle = self.roles.oracle(pretrain.psi0_teacher_spec(c.oracle, c.psi0.queries, streams.seed("teacher")))
             oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
             pairs = train.sample_pairs(c.psi0.queries, c.query.segment, streams.rng("queries"), self.style)
             save_preferences(tmp, Preferences.from_labels(pairs, oracle.label(pairs)))
@@ -149,9 +122,8 @@ class TrialCoordinator:
         return cache.cached_file("d-orig", key, ".npz", build)
 
     def mean_episode_return(self, bank) -> float:
-        """Mean original return of a full episode, from the mean per-step reward (the bank's last
-        episode of a worker may be cut short, so per-episode sums would underestimate it)."""
-        return float(np.mean(bank.original)) * self.spec.episode_len
+        """Mean original return of a full episode of ``bank`` (what the teacher's thresholds scale with)."""
+        return pretrain.bank_episode_return(bank, self.spec.episode_len)
 
     @property
     def in_dim(self) -> int:
@@ -224,15 +196,10 @@ class TrialCoordinator:
         psi0_canon = self.canon(learner, data)  # the adapter starts as an exact no-op: this is ψ0's
         probe = self.probe_inputs(held)
         probe_psi0 = learner.reward(probe["inputs"])
-        rng = streams.rng("queries")
-
-        def sample(k: int, length: int):
-            return train.sample_pairs(k, length, rng, self.style)
-
+        loop = PreferenceLoop.from_config(c, learner, oracle, BankPairs(train, self.style), streams.rng("queries"))
         history: list[dict[str, float]] = []
-        for n in round_sizes(c.query.budget, c.query.rounds):
-            metrics, _new = feedback_round(c, learner, oracle, sample, n, rng)
-            metrics = {**metrics, "pref/labels_used": float(oracle.used)}
+        for r in loop.run(round_sizes(c.query.budget, c.query.rounds)):
+            metrics = {**r.metrics, "pref/labels_used": float(oracle.used)}
             history.append(metrics)
             self.sink.log(metrics, step=int(oracle.used))
 

@@ -1,4 +1,4 @@
-"""Data that crosses a role or process boundary: frozen dataclasses of numpy arrays (style rule 7).
+"""Data that crosses a role or process boundary: frozen dataclasses of numpy arrays, so they pickle cleanly.
 
 Tensors never appear here; they stay inside learners. Every array is float32 unless stated.
 
@@ -6,7 +6,7 @@ Conventions used everywhere in flora:
   * B = batch of pairs (or segments), L = segment length, D_o = observation size, D_a = action size.
   * A preference label y is the probability that the *second* segment is preferred
     (y = 1: second, y = 0: first, y = 0.5: equal). This matches B-Pref's cross-entropy target
-    index (algorithms.md §1), so logits are ``[R(first), R(second)]``.
+    index, so logits are ``[R(first), R(second)]``.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class SegmentBatch:
                             self.episode[index], self.start[index])
 
     def window(self, start: int, stop: int) -> "SegmentBatch":
-        """Steps [start, stop) of every segment (SURF labels the central 50 of 60 steps, algorithms.md §6.1)."""
+        """Steps [start, stop) of every segment (SURF labels the central 50 of 60 steps, as alinlab/SURF)."""
         return SegmentBatch(self.obs[:, start:stop], self.act[:, start:stop], self.original[:, start:stop],
                             self.style[:, start:stop], self.episode, self.start + start)
 

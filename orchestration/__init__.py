@@ -1,4 +1,4 @@
 """Distribution at the edge: executors, Ray actors and tracking around the plain flora roles.
 
-``orchestration/actors.py`` is the only module that calls ``ray.remote`` (style rule 1).
+``orchestration/actors.py`` is the only module that calls ``ray.remote``.
 """

@@ -1,8 +1,8 @@
-"""Ray actors of one trial (issue #4, item 1). This is the ONLY module that calls ``ray.remote``.
+"""Ray actors of one trial. This is the ONLY module that calls ``ray.remote``.
 
 Each role actor hosts one plain flora object built from its frozen spec by the builders in
 :mod:`flora.roles` (``build_worker``, ``build_learner``, ``build_oracle``), as RLlib wraps its plain
-EnvRunner class (style.md §10 rule 1). The role hosts know nothing about bundles or timeouts: the
+EnvRunner class. The role hosts know nothing about bundles or timeouts: the
 options (resources, placement, restarts) are chosen by :mod:`orchestration.ray_roles` and
 :mod:`orchestration.ray_executor`. ``TrialHost`` is the coordinator's process and ``ProgressHub``
 the executor's mailbox of intermediate metrics.
@@ -13,15 +13,16 @@ first call (normally :meth:`RoleHost.ready`), not in the actor's ``__init__``.
 * An exception raised in an actor constructor reaches the caller only as the text of an
   ``ActorDiedError`` (the original exception object is not kept), so a bad spec would surface as a
   wall of Ray traceback. Raised from a method, the same exception arrives as ``RayTaskError`` whose
-  ``cause`` is the original exception; ``ray_roles`` unwraps it (issue #4, item 2).
+  ``cause`` is the original exception; ``ray_roles`` unwraps it, so errors read the same as inline.
 * A restarted env worker (``max_restarts``) re-runs ``__init__`` and then the retried call
   (``max_task_retries``); the retried call rebuilds the worker from the same spec. ``EnvWorker``
-  reseeds on every ``collect``, so the replayed call returns the same trajectories (issue #4, item 5).
+  reseeds on every ``collect``, so the replayed call returns the same trajectories.
 
-Contract of every role actor: ``ready() -> dict`` builds the role (raising its construction error)
-and reports pid, host and the wall time ``t`` it was done; ``get_attr(name)`` reads a plain
-attribute (``oracle.used``); the other methods forward to the hosted object with the same
-arguments and results (numpy / flora.types).
+One generic host serves every role (the kinds are :data:`ROLE_KINDS`): ``ready() -> dict`` builds the role
+(raising its construction error) and reports pid, host and the wall time ``t`` it was done;
+``call(method, args, kwargs)`` runs a method of the role's protocol (:mod:`flora.roles`) and ``get_attr(name)``
+reads one of its properties (``oracle.used``), with the same arguments and results as the plain object
+(numpy / flora.types). Nothing outside the protocol is reachable.
 """
 
 from __future__ import annotations
@@ -33,28 +34,37 @@ from typing import Any, Callable
 
 import ray
 
-from flora.roles import build_learner, build_oracle, build_worker
+from flora.roles import EnvWorker, Oracle, RewardLearner, build_learner, build_oracle, build_worker, contract_members
+
+
+# Role kinds: (builder of the plain object from its spec, the role's protocol, modules a warm host imports early).
+ROLE_KINDS: dict[str, tuple[Callable[[Any], Any], type, tuple[str, ...]]] = {
+    "env": (build_worker, EnvWorker, ()),
+    "learner": (build_learner, RewardLearner, ("torch", "flora.rewards.learner")),
+    "oracle": (build_oracle, Oracle, ()),
+}
 
 
 class RoleHost:
-    """Hosts one plain role object, built on first use from ``spec`` by ``build``.
+    """Hosts one plain role object of ``kind``, built on first use from ``spec``; calls its contract's methods by name.
 
-    ``spec`` may be None for a *warm* host started ahead of time (``warm()`` imports the role's
-    modules); ``configure(spec)`` gives it its spec before first use.
+    ``spec`` may be None for a *warm* host started ahead of time (``warm()`` imports the role's modules);
+    ``configure(spec)`` gives it its spec before first use.
     """
 
-    build: Callable[[Any], Any]
-    warm_imports: tuple[str, ...] = ()
-
-    def __init__(self, spec: Any = None):
-        self._spec = spec
+    def __init__(self, kind: str, spec: Any = None):
+        if kind not in ROLE_KINDS:
+            raise ValueError(f"unknown role kind {kind!r}; choose from {sorted(ROLE_KINDS)}")
+        self.kind, self._spec = kind, spec
+        self._build, contract, self._warm_imports = ROLE_KINDS[kind]
+        self._methods, self._props = contract_members(contract)
         self._obj: Any = None
 
     def _role(self) -> Any:
         if self._obj is None:
             if self._spec is None:
-                raise RuntimeError(f"{type(self).__name__} has no spec: call configure(spec) first")
-            self._obj = type(self).build(self._spec)
+                raise RuntimeError(f"the {self.kind} host has no spec: call configure(spec) first")
+            self._obj = self._build(self._spec)
         return self._obj
 
     def warm(self) -> float:
@@ -62,14 +72,14 @@ class RoleHost:
         import importlib
 
         t = time.perf_counter()
-        for name in self.warm_imports:
+        for name in self._warm_imports:
             importlib.import_module(name)
         return time.perf_counter() - t
 
     def configure(self, spec: Any) -> None:
         """Set the spec of a warm host (before its role is built)."""
         if self._obj is not None:
-            raise RuntimeError(f"{type(self).__name__} is already built")
+            raise RuntimeError(f"the {self.kind} host is already built")
         self._spec = spec
 
     def ready(self) -> dict[str, Any]:
@@ -77,75 +87,21 @@ class RoleHost:
         self._role()
         return {"pid": os.getpid(), "host": socket.gethostname(), "t": time.time()}
 
+    def call(self, method: str, args: tuple[Any, ...] = (), kwargs: dict[str, Any] | None = None) -> Any:
+        """``role.method(*args, **kwargs)`` for a method of the role's contract (nothing else is reachable)."""
+        if method not in self._methods:
+            raise AttributeError(f"{method!r} is not in the {self.kind} role's contract {list(self._methods)}")
+        return getattr(self._role(), method)(*args, **(kwargs or {}))
+
     def get_attr(self, name: str) -> Any:
-        """A plain attribute or property of the hosted object (``used``, ``remaining``)."""
+        """A property of the role's contract (``used``, ``remaining``)."""
+        if name not in self._props:
+            raise AttributeError(f"{name!r} is not a property of the {self.kind} role's contract {list(self._props)}")
         return getattr(self._role(), name)
 
 
-class EnvWorkerHost(RoleHost):
-    """``flora.envs.worker.EnvWorker`` built from a :class:`flora.roles.WorkerSpec`."""
-
-    build = staticmethod(build_worker)
-
-    def collect(self, steps: int, policy: str, seed: int) -> list:
-        # No progress callback across processes: the contract says remote callers omit it.
-        return self._role().collect(steps, policy, seed)
-
-    def evaluate(self, actor: dict, episodes: int, seed: int) -> list:
-        return self._role().evaluate(actor, episodes, seed)
-
-    def info(self) -> dict:
-        return self._role().info()
-
-
-class LearnerHost(RoleHost):
-    """``flora.rewards.learner.RewardLearner`` built from a :class:`flora.roles.LearnerSpec`."""
-
-    build = staticmethod(build_learner)
-    warm_imports = ("torch", "flora.rewards.learner")
-
-    def update(self, new: Any, unlabelled: Any = None) -> dict:
-        return self._role().update(new, unlabelled)
-
-    def reward(self, inputs: Any, bf16: bool = False) -> Any:
-        return self._role().reward(inputs, bf16=bf16)
-
-    def resume(self, state: Any, labelled: Any) -> None:
-        return self._role().resume(state, labelled)
-
-    def labelled_set(self) -> Any:
-        return self._role().labelled_set()
-
-    def member_probs(self, pairs: Any) -> Any:
-        return self._role().member_probs(pairs)
-
-    def get_state(self) -> Any:
-        return self._role().get_state()
-
-    def set_state(self, state: Any) -> None:
-        return self._role().set_state(state)
-
-    def trainable_params(self) -> int:
-        return int(self._role().trainable_params())
-
-    def set_scale(self, scale: float) -> None:
-        return self._role().set_scale(scale)
-
-
-class OracleHost(RoleHost):
-    """``flora.preferences.oracle.ScriptedTeacher`` built from a :class:`flora.roles.OracleSpec`."""
-
-    build = staticmethod(build_oracle)
-
-    def label(self, pairs: Any) -> Any:
-        return self._role().label(pairs)
-
-    def set_thresholds(self, *args: Any, **kwargs: Any) -> None:
-        return self._role().set_thresholds(*args, **kwargs)
-
-
 class ProgressHub:
-    """Mailbox of intermediate trial metrics, drained by the executor (orchestration.md §4.3).
+    """Mailbox of intermediate trial metrics, drained by the executor (docs/reference-notes.md, 'Ray').
 
     One hub per executor, outside every placement group (it needs no CPU). Coordinators ``report``
     synchronously, so once a trial's ``run`` has returned, all its reports are already in the hub
@@ -179,7 +135,7 @@ class TrialHost:
       env: environment variables to set before the trial (``FLORA_CACHE``: the driver's cache root,
         so every trial of a sweep shares one bank and ψ0; on a cluster it must be shared storage).
       timeouts: ``start_s`` / ``call_s`` / ``report_s`` bounds for child start-up, child calls and
-        progress reports (issue #4, item 2: nothing hangs forever).
+        progress reports, so nothing hangs forever.
       t_created: wall time the executor created this actor (start-up cost in the result's stats).
       warm_learner: a learner actor the executor started alongside this one (see RayRoles.learner).
     """
@@ -232,8 +188,6 @@ class _HubSink:
 # ------------------------------------------------------------------------------------- remote classes
 # Options that never change live here; per-trial options (bundle, CPUs, restarts, name) are set with
 # ``.options(...)`` by the caller.
-EnvWorkerActor = ray.remote(EnvWorkerHost)
-LearnerActor = ray.remote(LearnerHost)
-OracleActor = ray.remote(OracleHost)
+RoleActor = ray.remote(RoleHost)
 TrialCoordinatorActor = ray.remote(max_restarts=0)(TrialHost)
 ProgressHubActor = ray.remote(num_cpus=0, max_restarts=0)(ProgressHub)

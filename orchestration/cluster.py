@@ -1,4 +1,4 @@
-"""One trial on a chosen executor: the backend of ``flora adapt --executor inline|ray`` (issue #4, item 4).
+"""One trial on a chosen executor: the backend of ``flora adapt --executor inline|ray``.
 
 ``run_trial(config, executor)`` returns the trial's result dict (``flora.trial.TrialCoordinator.run``):
 

@@ -1,6 +1,6 @@
 """Executors run trials: in this process (InlineExecutor) or on Ray (orchestration.ray_executor).
 
-The sweep controller is the only caller. Contract (issue #4, item 2):
+The sweep controller is the only caller. Contract:
 
 * ``submit(request, on_progress)`` starts a trial; ``free_slots()`` says how many more may start now.
 * ``poll(timeout)`` returns the trials that finished since the last call (possibly none), waiting at

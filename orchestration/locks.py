@@ -31,8 +31,12 @@ import random
 import time
 import zlib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from flora.errors import FloraError
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection, Engine
 
 POLL_S = 0.02
 SCHEMA_TIMEOUT_S = 600.0  # a fresh MLflow schema is ~50 alembic revisions: seconds, minutes on a slow disk
@@ -120,7 +124,8 @@ class AdvisoryLock(_Lock):
     def __init__(self, url: str, name: str, what: str, timeout: float):
         super().__init__(what, timeout)
         self.url, self.key = url, zlib.crc32(f"flora-{name}".encode()) & 0x7FFFFFFF
-        self._engine = self._conn = None
+        self._engine: Engine | None = None
+        self._conn: Connection | None = None
 
     def _try(self) -> bool:
         import sqlalchemy

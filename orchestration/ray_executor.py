@@ -1,7 +1,7 @@
-"""RayExecutor: trials as coordinator actors in per-trial placement groups (issue #4, item 3).
+"""RayExecutor: trials as coordinator actors in per-trial placement groups.
 
 Implements the Executor contract of :mod:`orchestration.executors` (``submit / free_slots / poll /
-shutdown``) for the sweep controller, following orchestration.md §4.3:
+shutdown``) for the sweep controller (docs/reference-notes.md, 'Architecture' and 'Ray'):
 
 * **Ray.** Started or attached on the first ``submit``: if Ray is already initialised in this
   process (tests, a caller that configured it) it is reused and left running at ``shutdown``;
@@ -13,7 +13,8 @@ shutdown``) for the sweep controller, following orchestration.md §4.3:
   workers). ``poll`` checks readiness (``pg.wait(0)``) a tick at a time, never blocking the controller, and
   fails the trial with the bundle list and the cluster's free resources after ``pg_timeout_s``.
   ``free_slots()`` is 0 while any trial still waits for its bundles, so the controller never asks
-  for more trials than the cluster can place (orchestration.md §4.3, "Concurrency is limited by").
+  for more trials than the cluster can place (an asked but unscheduled trial would count as RUNNING
+  and skew the sampler).
 * **The coordinator actor** (``actors.TrialCoordinatorActor``) runs on bundle 0 and creates the
   role actors on their own bundles (``ray_roles.RayRoles``). The executor starts a *warm* learner
   actor on bundle 2 at the same moment, so the learner's process start and ``import torch``
@@ -46,7 +47,7 @@ from ray.exceptions import RayError
 from ray.util.placement_group import placement_group, remove_placement_group
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
-from orchestration.actors import LearnerActor, ProgressHubActor, TrialCoordinatorActor
+from orchestration.actors import ProgressHubActor, RoleActor, TrialCoordinatorActor
 from orchestration.executors import ProgressFn, TrialOutcome, TrialRequest, describe_error
 from orchestration.ray_roles import COORDINATOR, LEARNER, role_resources, trial_bundles, unwrap
 
@@ -126,7 +127,7 @@ class RayExecutor:
 
     def free_slots(self) -> int:
         if any(t.coord is None for t in self._trials.values()):
-            return 0  # a trial still waits for bundles: the cluster is full (orchestration.md §4.3)
+            return 0  # a trial still waits for bundles: the cluster is full
         return max(0, self.max_concurrency - len(self._trials))
 
     def poll(self, timeout: float) -> list[TrialOutcome]:
@@ -217,11 +218,11 @@ class RayExecutor:
         trial.extra["pg_wait_s"] = time.perf_counter() - trial.t_submit
         env = {k: v for k, v in os.environ.items() if k.startswith("FLORA_")}
         env["FLORA_CACHE"] = str(cache.cache_root())  # resolved here: the driver's cwd decides the default
-        # The learner's process start and `import torch` (the biggest fixed cost, orchestration.md §3.1)
+        # The learner's process start and `import torch` (the biggest fixed cost; docs/reference-notes.md, 'Ray')
         # overlap the coordinator's start; it stays on its own bundle and gets its spec later.
-        warm = LearnerActor.options(
+        warm: Any = RoleActor.options(  # an actor handle: ray's stubs do not type .method.remote()
             scheduling_strategy=PlacementGroupSchedulingStrategy(trial.pg, placement_group_bundle_index=LEARNER),
-            name=f"{trial.tag}/learner.warm", **trial.role_opts[LEARNER]).remote()
+            name=f"{trial.tag}/learner.warm", **trial.role_opts[LEARNER]).remote("learner")
         warm.warm.remote()
         trial.coord = TrialCoordinatorActor.options(
             scheduling_strategy=PlacementGroupSchedulingStrategy(trial.pg, placement_group_bundle_index=COORDINATOR),
@@ -234,6 +235,7 @@ class RayExecutor:
     def _pump_progress(self) -> None:
         if self._hub is None:
             return
+        trial: _Trial | None
         try:
             items = ray.get(self._hub.drain.remote(), timeout=self.timeouts["report_s"])
         except RayError as exc:

@@ -1,17 +1,18 @@
-"""RayRoles: the trial's roles as Ray actors pinned to explicit placement-group bundles (issue #4, item 2).
+"""RayRoles: the trial's roles as Ray actors pinned to explicit placement-group bundles.
 
 ``RayRoles`` implements :class:`flora.roles.RoleFactory`. It runs inside the trial-coordinator actor
-(``actors.TrialHost``), so ``flora.trial.TrialCoordinator`` gets proxies whose methods look exactly
-like the plain objects': ``proxy.method(*a)`` is ``ray.get(actor.method.remote(*a))`` with a timeout,
-and attributes (``oracle.used``) are read through the actor's ``get_attr``.
+(``actors.TrialHost``), so the trial gets remote handles (:class:`RemoteRole`) that satisfy the same role
+protocols as the plain objects: ``handle.method(*a)`` is ``ray.get(actor.call.remote("method", a, {}))`` with a
+timeout, and properties (``oracle.used``) are read through the actor's ``get_attr``. Env workers come as one
+:class:`RayWorkers` group whose ``foreach`` runs calls on every worker at once.
 
 Bundle layout of a trial's placement group (:func:`trial_bundles`): 0 coordinator, 1 oracle,
 2 learner, 3.. env workers. Every child is created with
 ``PlacementGroupSchedulingStrategy(pg, placement_group_bundle_index=i)``: relying on
 ``placement_group_capture_child_tasks`` with heterogeneous fractional bundles lets a small actor
-take a big bundle and hangs the trial (orchestration.md §4.3, the measured pitfall).
+take a big bundle and hangs the trial (measured; docs/reference-notes.md, 'Ray').
 
-Errors (issue #4, items 2 and 5): a role's own :class:`flora.errors.FloraError` is re-raised as is
+Errors: a role's own :class:`flora.errors.FloraError` is re-raised as is
 (a bad env name reads the same as inline); a dead actor, a call past its timeout or any other
 remote exception becomes :class:`RoleFailed` whose message is a one-paragraph reason, never a Ray
 traceback wall. Env workers restart (``max_restarts``) and their in-flight ``collect`` is retried
@@ -21,11 +22,12 @@ the trial.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import Any, cast
 
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayError, RayTaskError
@@ -33,8 +35,8 @@ from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from flora.config import ResourcesConfig
 from flora.errors import FloraError
-from flora.roles import LearnerSpec, OracleSpec, WorkerSpec
-from orchestration.actors import EnvWorkerActor, LearnerActor, OracleActor
+from flora.roles import EnvWorker, LearnerSpec, Oracle, OracleSpec, RewardLearner, WorkerSpec, contract_members
+from orchestration.actors import RoleActor
 
 COORDINATOR, ORACLE, LEARNER, FIRST_ENV = 0, 1, 2, 3
 MIN_CPU = 0.01  # Ray rejects all-zero bundles; a role configured with 0 CPUs gets this much
@@ -122,24 +124,43 @@ def describe_role_error(exc: BaseException) -> str:
 
 
 # ----------------------------------------------------------------------------------------- proxies
-class _Proxy:
-    """Synchronous face of one role actor.
+class RemoteRole:
+    """Synchronous handle of one role actor that satisfies the role's protocol (:mod:`flora.roles`).
 
-    The actor is started when the proxy is made but not waited for: the first call first waits
-    (up to ``start_timeout_s`` from creation) for the actor's ``ready()``, so roles a trial asks
-    for back to back (learner, then oracle; every env worker) start in parallel, and a start-up
-    error still surfaces, as the role's own message, at that first call. Every call is then
-    bounded by ``timeout_s``.
+    ``handle.update(new)`` is ``ray.get(actor.call.remote("update", (new,), {}))`` with a timeout; a property of
+    the protocol (``oracle.used``) is read through the actor's ``get_attr``. Only the protocol's members are
+    forwarded (:func:`flora.roles.contract_members`): anything else is an AttributeError here, as on the plain
+    object it stands for.
+
+    The actor is started when the handle is made but not waited for: the first call first waits (up to
+    ``start_timeout_s`` from creation) for the actor's ``ready()``, so roles a trial asks for back to back (learner,
+    then oracle; every env worker) start in parallel, and a start-up error still surfaces, as the role's own
+    message, at that first call. Every call is then bounded by ``timeout_s``.
     """
 
-    kind = "role"  # the stats key prefix
-
-    def __init__(self, roles: "RayRoles", actor: Any, what: str):
-        self._roles, self.actor, self.what = roles, actor, what
+    def __init__(self, roles: "RayRoles", actor: Any, what: str, kind: str, contract: type):
+        self._roles, self.actor, self.what, self.kind = roles, actor, what, kind
+        self._methods, self._props = contract_members(contract)
         self.timeout_s, self.start_timeout_s = roles.call_timeout_s, roles.start_timeout_s
         self._t_created = time.time()
         self._ready_ref: Any = actor.ready.remote()
         self._t_ready: float | None = None
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached for names that are not instance attributes: the role's contract
+        if name in self.__dict__.get("_methods", ()):
+            return functools.partial(self.call, name)
+        if name in self.__dict__.get("_props", ()):
+            return self._resolve(name, (self.actor.get_attr.remote(name), time.perf_counter()))
+        raise AttributeError(f"{self.what} has no {name!r} in its role contract")
+
+    def call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        return self._resolve(method, self.submit(method, *args, **kwargs))
+
+    def submit(self, method: str, *args: Any, **kwargs: Any) -> tuple[Any, float]:
+        """Start ``method`` on the actor; :meth:`resolve` waits for it. Queued behind ``ready()`` on the actor, so
+        it may be sent before the role is confirmed built."""
+        return self.actor.call.remote(method, args, kwargs), time.perf_counter()
 
     def _wait_ready(self) -> float:
         """Block until the role is built (once); returns when that was confirmed (perf_counter)."""
@@ -154,13 +175,6 @@ class _Proxy:
             self._roles._record_start(self.kind, float(info["t"]) - self._t_created)
         return self._t_ready
 
-    def _call(self, method: str, *args: Any) -> Any:
-        return self._resolve(method, self._submit(method, *args))
-
-    def _submit(self, method: str, *args: Any) -> tuple[Any, float]:
-        # Queued behind ready() on the actor, so it may be sent before the role is confirmed built.
-        return getattr(self.actor, method).remote(*args), time.perf_counter()
-
     def _resolve(self, method: str, pending: tuple[Any, float]) -> Any:
         ref, t_submit = pending
         t0 = max(t_submit, self._wait_ready())
@@ -173,112 +187,38 @@ class _Proxy:
         finally:
             self._roles._record(f"{self.kind}.{method}", time.perf_counter() - t0)
 
+    resolve = _resolve
+
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.what}>"
 
 
-class EnvWorkerProxy(_Proxy):
-    """``EnvWorker`` contract: ``collect(steps, policy, seed) -> list[Trajectory]``."""
+class RayWorkers:
+    """:class:`flora.roles.WorkerGroup` of env-worker actors: ``foreach`` submits every call, then resolves them
+    in order, so the workers run in parallel while the caller sees ordinary results."""
 
-    kind = "env"
-
-    def collect(self, steps: int, policy: str, seed: int, progress: Any = None) -> Sequence:
-        """Start ``collect`` on the actor and return its trajectories as a lazy sequence.
-
-        ``flora.preferences.bank.collect_bank`` calls its workers one after another; resolving
-        each result on first use (``len``, indexing, iteration) lets every worker's chunk run in
-        parallel while the caller still sees an ordinary sequence of trajectories, in order.
-        A failure (a dead worker past its restarts, a timeout) is raised on that first use.
-        ``progress`` is a local callback and cannot cross processes (EnvWorker.collect's
-        contract); if given, the result is resolved at once and the callback fed per episode.
-        """
-        result = _PendingCollect(self, self._submit("collect", steps, policy, seed))
-        if progress is not None:
-            for traj in result:
-                progress(len(traj))
-        return result
-
-    def evaluate(self, actor: dict, episodes: int, seed: int) -> Sequence:
-        """Start ``evaluate`` on the actor; a lazy sequence as :meth:`collect` (workers run in parallel)."""
-        return _PendingCollect(self, self._submit("evaluate", actor, episodes, seed), "evaluate")
-
-    def info(self) -> dict:
-        return self._call("info")
-
-
-class _PendingCollect(Sequence):
-    """The trajectories of one in-flight ``collect`` or ``evaluate`` call; fetched (once) on first use."""
-
-    def __init__(self, proxy: EnvWorkerProxy, pending: tuple[Any, float], method: str = "collect"):
-        self._proxy, self._pending, self._method = proxy, pending, method
-        self._value: list | None = None
-
-    def _get(self) -> list:
-        if self._value is None:
-            self._value = list(self._proxy._resolve(self._method, self._pending))
-        return self._value
+    def __init__(self, roles: "RayRoles", workers: list[RemoteRole]):
+        self._roles, self.workers = roles, workers
 
     def __len__(self) -> int:
-        return len(self._get())
+        return len(self.workers)
 
-    def __getitem__(self, index: Any) -> Any:
-        return self._get()[index]
+    def __getitem__(self, i: int) -> RemoteRole:
+        return self.workers[i]
 
-    def __iter__(self) -> Iterator:
-        return iter(self._get())
+    def foreach(self, method: str, calls: Sequence[tuple[int, tuple[Any, ...]]],
+                on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
+        pending = [(self.workers[i], self.workers[i].submit(method, *args)) for i, args in calls]
+        out = []
+        for k, (worker, p) in enumerate(pending):
+            out.append(worker.resolve(method, p))
+            if on_result is not None:
+                on_result(k, out[-1])
+        return out
 
-
-class LearnerProxy(_Proxy):
-    """``RewardLearner`` contract (flora.roles docstring)."""
-
-    kind = "learner"
-
-    def update(self, new: Any, unlabelled: Any = None) -> dict:
-        return self._call("update", new, unlabelled)
-
-    def reward(self, inputs: Any, bf16: bool = False) -> Any:
-        return self._call("reward", inputs, bf16)
-
-    def resume(self, state: Any, labelled: Any) -> None:
-        return self._call("resume", state, labelled)
-
-    def labelled_set(self) -> Any:
-        return self._call("labelled_set")
-
-    def member_probs(self, pairs: Any) -> Any:
-        return self._call("member_probs", pairs)
-
-    def get_state(self) -> Any:
-        return self._call("get_state")
-
-    def set_state(self, state: Any) -> None:
-        return self._call("set_state", state)
-
-    def trainable_params(self) -> int:
-        return self._call("trainable_params")
-
-    def set_scale(self, scale: float) -> None:
-        return self._call("set_scale", scale)
-
-
-class OracleProxy(_Proxy):
-    """``ScriptedTeacher`` contract: ``label``, ``set_thresholds``, ``used``/``remaining``."""
-
-    kind = "oracle"
-
-    def label(self, pairs: Any) -> Any:
-        return self._call("label", pairs)
-
-    def set_thresholds(self, *args: Any) -> None:
-        return self._call("set_thresholds", *args)
-
-    @property
-    def used(self) -> int:
-        return self._call("get_attr", "used")
-
-    @property
-    def remaining(self) -> int:
-        return self._call("get_attr", "remaining")
+    def release(self) -> None:
+        for w in self.workers:
+            self._roles._kill(w.actor)
 
 
 # -------------------------------------------------------------------------------------- the factory
@@ -292,7 +232,7 @@ class RayRoles:
         find them with ``ray.get_actor``.
       start_timeout_s: bound on building a role (process start, ``import torch``, loading ψ0).
       call_timeout_s: bound on any single role call (a whole bank chunk is one ``collect`` call).
-      warm_learner: a ``LearnerActor`` already started without spec on bundle 2, or None.
+      warm_learner: a learner ``RoleActor`` already started without spec on bundle 2, or None.
     """
 
     def __init__(self, pg: Any, resources: ResourcesConfig, tag: str, start_timeout_s: float = 120.0,
@@ -307,18 +247,18 @@ class RayRoles:
         self._starts: dict[str, list[float]] = {}
 
     # RoleFactory -----------------------------------------------------------------------------
-    def env_workers(self, specs: list[WorkerSpec]) -> list[EnvWorkerProxy]:
+    def env_workers(self, specs: list[WorkerSpec]) -> RayWorkers:
         """One actor per spec on bundles 3, 4, ...; restarted after a crash, its call retried."""
         if len(specs) > self.res.env_workers:
             raise RoleFailed(f"{len(specs)} env workers asked for, but the trial's placement group has "
                              f"{self.res.env_workers} env-worker bundles (resources.env_workers)")
         restarts = int(self.res.max_restarts)
-        return [EnvWorkerProxy(self, self._create(EnvWorkerActor, FIRST_ENV + i, f"env{i}", spec,
-                                                  max_restarts=restarts, max_task_retries=restarts),
-                               f"env worker {i}")
-                for i, spec in enumerate(specs)]
+        return RayWorkers(self, [RemoteRole(self, self._create("env", FIRST_ENV + i, f"env{i}", spec,
+                                                               max_restarts=restarts, max_task_retries=restarts),
+                                            f"env worker {i}", "env", EnvWorker)
+                                 for i, spec in enumerate(specs)])
 
-    def learner(self, spec: LearnerSpec) -> LearnerProxy:
+    def learner(self, spec: LearnerSpec) -> RewardLearner:
         """The reward learner on bundle 2. Never restarted: its state is the trial's.
 
         The first one is the executor's warm learner when there is one (started with the
@@ -328,23 +268,25 @@ class RayRoles:
         if actor is not None:
             actor.configure.remote(spec)  # this caller's calls run in order: configure, then ready
         else:
-            actor = self._create(LearnerActor, LEARNER, "learner", spec)
-        return LearnerProxy(self, actor, "reward learner")
+            actor = self._create("learner", LEARNER, "learner", spec)
+        return cast(RewardLearner, RemoteRole(self, actor, "reward learner", "learner", RewardLearner))
 
-    def oracle(self, spec: OracleSpec) -> OracleProxy:
+    def oracle(self, spec: OracleSpec) -> Oracle:
         """The scripted teacher on bundle 1. Never restarted: it counts the budget."""
-        return OracleProxy(self, self._create(OracleActor, ORACLE, "oracle", spec), "oracle")
+        return cast(Oracle, RemoteRole(self, self._create("oracle", ORACLE, "oracle", spec), "oracle", "oracle", Oracle))
 
     def release(self, role: Any) -> None:
-        """Kill the role's actor; its bundle is free again once the process has exited."""
-        if isinstance(role, _Proxy):
+        """Kill the role's actor(s); their bundles are free again once the processes have exited."""
+        if isinstance(role, RayWorkers):
+            role.release()
+        elif isinstance(role, RemoteRole):
             self._kill(role.actor)
 
     # helpers ---------------------------------------------------------------------------------
-    def _create(self, cls: Any, bundle: int, name: str, spec: Any, **extra: Any) -> Any:
+    def _create(self, kind: str, bundle: int, name: str, spec: Any, **extra: Any) -> Any:
         strategy = PlacementGroupSchedulingStrategy(self.pg, placement_group_bundle_index=bundle)
-        return cls.options(scheduling_strategy=strategy, name=f"{self.tag}/{name}.{next(self._serial)}",
-                           **self._opts[bundle], **extra).remote(spec)
+        return RoleActor.options(scheduling_strategy=strategy, name=f"{self.tag}/{name}.{next(self._serial)}",
+                                 **self._opts[bundle], **extra).remote(kind, spec)
 
     @staticmethod
     def _kill(actor: Any) -> None:

@@ -1,4 +1,4 @@
-"""MLflow run layout for sweeps, and a batched MetricSink (issue #5, item 3; orchestration.md §5.2).
+"""MLflow run layout for sweeps, and a batched MetricSink (docs/reference-notes.md, 'MLflow layout').
 
 Layout:
 
@@ -11,8 +11,8 @@ Layout:
   as params; per-round metrics with step = labels used; ``final/*`` copies.
 
 The controller alone opens and closes runs and sets their status with ``set_terminated``
-(FINISHED / FAILED / KILLED from the Optuna state), never through atexit (orchestration.md §2, §3.3:
-a killed process's fluent run ends up FINISHED). All calls go through ``MlflowClient`` with explicit
+(FINISHED / FAILED / KILLED from the Optuna state), never through atexit (a killed process's fluent run
+ends up FINISHED; docs/reference-notes.md, 'MLflow'). All calls go through ``MlflowClient`` with explicit
 run ids, because several trials are in flight at once and the fluent API keeps one global active run.
 mlflow is imported lazily, so importing this module stays cheap.
 """
@@ -25,15 +25,19 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 from orchestration.locks import first_contact
+from orchestration import store_layout as layout
 
-# MLflow's own tag for nesting: what start_run(parent_run_id=...) writes (orchestration.md §3.3).
+if TYPE_CHECKING:
+    from concurrent.futures import ThreadPoolExecutor
+
+# MLflow's own tag for nesting: what start_run(parent_run_id=...) writes.
 PARENT_TAG = "mlflow.parentRunId"
-MAX_PARAMS_PER_BATCH = 100  # MlflowClient.log_batch limits (orchestration.md §3.3)
+MAX_PARAMS_PER_BATCH = 100  # MlflowClient.log_batch limits (docs/reference-notes.md, 'MLflow')
 MAX_METRICS_PER_BATCH = 1000
-FINISHED, FAILED, KILLED = "FINISHED", "FAILED", "KILLED"
+FINISHED, FAILED, KILLED = layout.FINISHED, layout.FAILED, layout.KILLED
 
 
 def experiment_name(env_label: str, sweep_name: str) -> str:
@@ -54,7 +58,7 @@ def trial_run_name(number: int, cfg: Any) -> str:
 def trial_tags(number: int, study_name: str, cfg: Any, seeds: list, retry_of: int | None = None) -> dict[str, str]:
     """Searchable string tags (UI filter ``tags.adapter = 'lora' and tags.rank = '8'``)."""
     tags = {
-        "flora.kind": "trial",
+        layout.KIND: "trial",
         "optuna.study_name": study_name,
         "optuna.trial_number": str(number),
         "method": cfg.method_name,
@@ -63,10 +67,10 @@ def trial_tags(number: int, study_name: str, cfg: Any, seeds: list, retry_of: in
         "budget": str(cfg.query.budget),
         "env": _canonical_env(cfg.env.name),
         "seed": ",".join(str(s) for s in seeds),
-        "flora.state": "RUNNING",
-        "flora.pareto": "false",
+        layout.STATE: "RUNNING",
+        layout.PARETO: "false",
     }
-    if cfg.adapter_kind == "lora":  # rank/alpha mean nothing for a full fine-tune
+    if "adapter.rank" not in cfg.unread_fields():  # rank/alpha mean nothing for a full fine-tune
         tags["rank"], tags["alpha"] = str(cfg.adapter.rank), f"{cfg.adapter.alpha:g}"
     if retry_of is not None:
         tags["retry_of"] = str(retry_of)
@@ -83,8 +87,8 @@ def tune_sqlite(db_path: str | Path) -> None:
     Without this each small commit (a param, a tag, a user attr) pays an fsync, which alone costs the
     controller several % of trial time (bench/sweep_overhead.py). WAL + NORMAL survives a killed process
     (the SIGKILL resume test); only an OS crash or power cut can lose the last commits, never corrupt the
-    file. WAL also lets optuna-dashboard / mlflow ui read while a sweep writes (orchestration.md §2, sqlite
-    locking). Not for network filesystems: use Postgres there.
+    file. WAL also lets optuna-dashboard / mlflow ui read while a sweep writes (docs/reference-notes.md,
+    'Optuna'). Not for network filesystems: use Postgres there.
     """
     import sqlite3
 
@@ -133,7 +137,8 @@ class MLflowSink:
 
     ``log(metrics, step)`` only buffers; a batch goes out when ``flush_s`` seconds passed since the last
     one, when ``max_buffer`` points are waiting, and on ``close()``. One batch of 200 points costs about
-    what one ``log_metric`` call does (orchestration.md §3.3). Non-finite and non-numeric values are dropped.
+    what one ``log_metric`` call does (measured; docs/reference-notes.md, 'MLflow'). Non-finite and
+    non-numeric values are dropped.
     """
 
     def __init__(self, tracker: "Tracker", run_id: str, flush_s: float = 10.0, max_buffer: int = MAX_METRICS_PER_BATCH):
@@ -193,7 +198,7 @@ class Tracker:
         self.seconds = 0.0
         self.background_seconds = 0.0
         self._thread = threading.get_ident()
-        self._pool = None
+        self._pool: ThreadPoolExecutor | None = None
         self._pending: list = []
 
     def defer(self, fn, *args, **kwargs) -> None:
@@ -273,7 +278,7 @@ class Tracker:
                 run_id = self._oldest_parent(experiment_id, study_name)
             if run_id is None:
                 mine = self.client.create_run(experiment_id, run_name=f"sweep:{study_name}",
-                                              tags={"flora.kind": "sweep", **tags}).info.run_id
+                                              tags={layout.KIND: "sweep", **tags}).info.run_id
                 run_id = self._oldest_parent(experiment_id, study_name) or mine
                 if run_id != mine:
                     self.client.delete_run(mine)

@@ -1,4 +1,4 @@
-# Preference budget: how many style labels each method needs (algorithms.md §10, tier 0 budgets).
+# Preference budget: how many style labels each method needs (docs/reference-notes.md, 'Paper and benchmark budgets').
 name: budget
 description: All five methods x preference budgets on walker-walk, offline tier
 mode: offline

@@ -1,6 +1,6 @@
-"""``flora sweep run|status|pareto`` (issue #5, item 4; orchestration.md §5.1 "CLI").
+"""``flora sweep run|status|pareto`` (docs/reference-notes.md, 'Sweep YAML and CLI').
 
-``flora/cli.py`` calls :func:`add_sweep_parser` on its subparsers; every handler returns an exit code
+``flora_cli/main.py`` calls :func:`add_sweep_parser` on its subparsers; every handler returns an exit code
 (0 ok, 1 the sweep stopped on failures, 2 bad input: spec, storage or study name; 3 the sweep ended
 without covering its grid: points whose retries are used up, named in the summary; 130 interrupted).
 optuna, mlflow and ray are imported inside handlers only, so ``flora --help`` stays fast.
@@ -8,7 +8,7 @@ optuna, mlflow and ray are imported inside handlers only, so ``flora --help`` st
 ``sweep run`` validates the whole spec, then probes both stores (sweeps.preflight), before touching any
 storage: a bad spec or store exits 2 with a message naming the key or URL, and creates no Optuna study or
 trial and no MLflow run. Rerunning the same command resumes (sweeps.resume). ``python -m sweeps.cli sweep
-run SPEC`` works without flora/cli.py.
+run SPEC`` works without flora_cli.
 """
 
 from __future__ import annotations
@@ -17,11 +17,13 @@ import argparse
 import signal
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from flora.errors import FloraError
+from orchestration.store_layout import STORAGE_ENV, TRACKING_ENV
 
-STORAGE_ENV, TRACKING_ENV = "FLORA_OPTUNA_STORAGE", "MLFLOW_TRACKING_URI"
+if TYPE_CHECKING:
+    from sweeps.report import SweepResult
 
 
 def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
@@ -89,13 +91,12 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     from sweeps.resume import DEFAULT_STORAGE, DEFAULT_TRACKING_URI, resolve_url
     from sweeps.spec import load_spec, smoke
 
-    try:  # everything up to here touches no storage (issue #5, item 4)
-        from flora.cli import _parse_sets
+    try:  # everything up to here touches no storage, so a bad spec writes nothing
+        from flora.config import parse_sets
 
-        sweep = load_spec(args.spec, _parse_sets(args.set))
+        sweep = load_spec(args.spec, parse_sets(args.set))
         if args.smoke:
             sweep = smoke(sweep)
-        sweep.check_runnable()
         if args.max_concurrency is not None and args.max_concurrency < 1:
             raise FloraError(f"--max-concurrency: must be >= 1, got {args.max_concurrency}")
         storage = resolve_url(args.storage, STORAGE_ENV, sweep.storage, DEFAULT_STORAGE)
@@ -112,6 +113,7 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM -> the same clean stop as Ctrl-C
     executor = controller = None
+    result: SweepResult | None
     try:
         executor = _executor(args, concurrency)
         controller = SweepController(sweep, storage, tracking, executor, force=args.force)

@@ -1,6 +1,6 @@
-"""The sweep controller: Optuna ask-and-tell over an Executor, the study's only writer (issue #5, item 2).
+"""The sweep controller: Optuna ask-and-tell over an Executor, the study's only writer.
 
-One controller process (orchestration.md §4.2, §4.3):
+One controller process (docs/reference-notes.md, 'Architecture'):
 
 * opens or resumes the study (sweeps.resume) and the MLflow parent run (orchestration.tracking);
 * per trial: ``study.ask(distributions)`` (define-and-run), one TrialConfig per replicate seed, a child
@@ -29,7 +29,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from flora.errors import FloraError
 from orchestration.executors import TrialOutcome, TrialRequest
@@ -38,6 +38,10 @@ from orchestration.tracking import FAILED, FINISHED, KILLED, Tracker, experiment
 from sweeps import recovery, resume
 from sweeps.report import StepMeans, SweepResult, aggregate, best_rows, dial_series, log_parent_summary, nondominated
 from sweeps.space import distributions, effective_key, resolve
+from orchestration import store_layout as layout
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 
 class SweepAborted(FloraError):
@@ -100,7 +104,7 @@ class SweepController:
         self._unpark: deque = deque()
         self._finals: dict[int, dict] = {}  # this controller's COMPLETE trials' final/* metrics (for reuse)
         self._snap: tuple[float, list] = (0.0, [])
-        self._bar = None
+        self._bar: tqdm | None = None
 
     # ------------------------------------------------------------------------------------------------ timing
     def _timed(self, what: str, fn, *a, **kw):
@@ -121,9 +125,9 @@ class SweepController:
         self.tracker = Tracker(self.tracking_uri)
         self.experiment_id = self.tracker.experiment_id(experiment_name(s.env_label(), s.name))
         attrs = self.study.user_attrs
-        tags = {"optuna.study_name": s.name, "flora.spec_sha": s.sha, "flora.method": s.method,
-                "flora.directions": ",".join(s.directions), "flora.metrics": ",".join(s.metric_names),
-                "flora.run_cap": str(s.run_cap)}
+        tags = {"optuna.study_name": s.name, layout.SPEC_SHA: s.sha, layout.METHOD: s.method,
+                layout.DIRECTIONS: ",".join(s.directions), layout.METRICS: ",".join(s.metric_names),
+                layout.RUN_CAP: str(s.run_cap)}
         self.parent_id = self.tracker.open_parent(self.experiment_id, s.name, attrs.get("mlflow.parent_run_id"), tags)
         if attrs.get("mlflow.parent_run_id") != self.parent_id:
             self.study.set_user_attr("mlflow.parent_run_id", self.parent_id)
@@ -166,7 +170,7 @@ class SweepController:
         rid = frozen.user_attrs.get("mlflow_run_id")
         ids = [rid] if rid else self.tracker.running_children(self.experiment_id, self.parent_id, frozen.number)
         for r in ids:
-            self.tracker.end(r, KILLED, {"flora.state": "FAIL", "flora.error": "lost: its controller stopped"})
+            self.tracker.end(r, KILLED, {layout.STATE: "FAIL", layout.ERROR: "lost: its controller stopped"})
 
     # ------------------------------------------------------------------------------------------------ asking
     def _fill(self) -> None:
@@ -204,7 +208,7 @@ class SweepController:
     def _withdraw(self, trial) -> None:
         """Another controller took the last slot at the same moment: give this trial back (see module doc)."""
         fixed = "fixed_params" in self.study._storage.get_trial_system_attrs(trial._trial_id)  # enqueued
-        self._timed("storage", trial.set_user_attr, "flora.withdrawn", True)
+        self._timed("storage", trial.set_user_attr, layout.WITHDRAWN, True)
         # Its params are owed another run when they were a retry or a grid point; a sampled point is not.
         kind = recovery.INTERRUPTED if fixed or self.sweep.method in ("grid", "bruteforce") else recovery.FINAL
         self._timed("tell", recovery.fail, self.study, trial, kind, "withdrawn: run_cap was reached meanwhile")
@@ -221,7 +225,7 @@ class SweepController:
             self._fail_untracked(trial, f"invalid config for params {params}: {exc}")
             return
         key = effective_key(configs)
-        self._timed("storage", trial.set_user_attr, "flora.config_key", key)
+        self._timed("storage", trial.set_user_attr, layout.CONFIG_KEY, key)
         self._start(trial, configs, key)
 
     def _start(self, trial, configs: list, key: str) -> None:
@@ -239,7 +243,7 @@ class SweepController:
         flat["seed"] = ",".join(str(x) for x in seeds)
         tags = trial_tags(trial.number, s.name, configs[0], seeds, retry_of)
         if source is not None:
-            tags["flora.reused_from"] = str(source.number)
+            tags[layout.REUSED_FROM] = str(source.number)
         rid = self.tracker.start_trial(self.experiment_id, self.parent_id, trial_run_name(trial.number, configs[0]),
                                        tags, flat)
         self._timed("storage", trial.set_user_attr, "mlflow_run_id", rid)
@@ -257,7 +261,7 @@ class SweepController:
     def _same_computation(self, key: str):
         """A COMPLETE trial that computed exactly this (see sweeps.space.effective_key), or None."""
         for t in self._complete.values():
-            if t.user_attrs.get("flora.config_key") == key and t.user_attrs.get("mlflow_run_id"):
+            if t.user_attrs.get(layout.CONFIG_KEY) == key and t.user_attrs.get("mlflow_run_id"):
                 return t
         return None
 
@@ -270,8 +274,8 @@ class SweepController:
         finals = self._finals.get(source.number) or self.tracker.final_metrics(source.user_attrs["mlflow_run_id"])
         sink = self.tracker.sink(rid)
         sink.log(finals, int(finals.get("final/labels_used", 0)))
-        self._timed("storage", trial.set_user_attr, "flora.reused_from", source.number)
-        self._close(trial, rid, sink, FINISHED, {"flora.state": "COMPLETE"}, TrialState.COMPLETE, list(source.values))
+        self._timed("storage", trial.set_user_attr, layout.REUSED_FROM, source.number)
+        self._close(trial, rid, sink, FINISHED, {layout.STATE: "COMPLETE"}, TrialState.COMPLETE, list(source.values))
         self._reused += 1
         self._record(trial, list(source.values))
         self._advance()
@@ -351,15 +355,15 @@ class SweepController:
         self.heartbeat.remove(n)
         self._unpark.extend(self._parked.pop(live.key, []))  # started (or reused) by the next _fill
         if live.stop == "failed":
-            self._timed("storage", live.trial.set_user_attr, "flora.error", live.error[:2000])
+            self._timed("storage", live.trial.set_user_attr, layout.ERROR, live.error[:2000])
             self._timed("storage", live.trial.set_user_attr, recovery.FAIL_KIND, recovery.FAILED)
             self._close(live.trial, live.run_id, live.sink, FAILED,
-                        {"flora.state": "FAIL", "flora.error": live.error[:4000]}, TrialState.FAIL,
+                        {layout.STATE: "FAIL", layout.ERROR: live.error[:4000]}, TrialState.FAIL,
                         then=self._requeue)
             self._count_failure(live.error)
             return
         if live.stop == "pruned":
-            self._close(live.trial, live.run_id, live.sink, KILLED, {"flora.state": "PRUNED"}, TrialState.PRUNED)
+            self._close(live.trial, live.run_id, live.sink, KILLED, {layout.STATE: "PRUNED"}, TrialState.PRUNED)
             self._failed_in_row = 0
             self._advance()
             return
@@ -367,10 +371,10 @@ class SweepController:
         values, finals = aggregate(results, self.sweep.metric_names)
         bad = [m for m, v in zip(self.sweep.metric_names, values) if not math.isfinite(v)]
         if bad:
-            live.stop, live.error = "failed", f"objective {bad[0]} is not finite"
-            self._timed("storage", live.trial.set_user_attr, "flora.error", live.error)
+            live.stop, live.error = "failed", f"objective {bad[0]} is not finite" + _undefined_why(bad[0], results)
+            self._timed("storage", live.trial.set_user_attr, layout.ERROR, live.error)
             self._timed("storage", live.trial.set_user_attr, recovery.FAIL_KIND, recovery.FINAL)
-            self._close(live.trial, live.run_id, live.sink, FAILED, {"flora.state": "FAIL", "flora.error": live.error},
+            self._close(live.trial, live.run_id, live.sink, FAILED, {layout.STATE: "FAIL", layout.ERROR: live.error},
                         TrialState.FAIL)
             self._count_failure(live.error)
             return
@@ -379,7 +383,7 @@ class SweepController:
         dial = dial_series(results)
         for at in sorted(dial):
             live.sink.log(dial[at], at)
-        self._close(live.trial, live.run_id, live.sink, FINISHED, {"flora.state": "COMPLETE"}, TrialState.COMPLETE, values)
+        self._close(live.trial, live.run_id, live.sink, FINISHED, {layout.STATE: "COMPLETE"}, TrialState.COMPLETE, values)
         self._failed_in_row = 0
         self._record(live.trial, values)
         self._advance()
@@ -401,7 +405,7 @@ class SweepController:
         else:
             told = self._timed("tell", recovery.safe_tell, self.study, trial, state=state)
         if not told:
-            self.tracker.end(run_id, KILLED, {"flora.state": "FAIL", "flora.error": "finished by another controller"})
+            self.tracker.end(run_id, KILLED, {layout.STATE: "FAIL", layout.ERROR: "finished by another controller"})
         elif then is not None:
             then()
 
@@ -420,7 +424,7 @@ class SweepController:
 
         frozen = FrozenTrial(trial.number, TrialState.COMPLETE, None, None, None, {}, {},
                              {"mlflow_run_id": trial.user_attrs.get("mlflow_run_id"),
-                              "flora.config_key": trial.user_attrs.get("flora.config_key")}, {}, {}, trial._trial_id,
+                              layout.CONFIG_KEY: trial.user_attrs.get(layout.CONFIG_KEY)}, {}, {}, trial._trial_id,
                              values=values)
         self._complete[trial.number] = frozen
         self._update_pareto()
@@ -434,7 +438,7 @@ class SweepController:
         for n in now ^ self._pareto:
             rid = self._complete[n].user_attrs.get("mlflow_run_id") if n in self._complete else None
             if rid:  # a display tag: written off the controller's path (Tracker.defer)
-                self.tracker.defer(self.tracker.client.set_tag, rid, "flora.pareto", str(n in now).lower())
+                self.tracker.defer(self.tracker.client.set_tag, rid, layout.PARETO, str(n in now).lower())
         self._pareto = now
 
     # ------------------------------------------------------------------------------------------------ the loop
@@ -449,7 +453,6 @@ class SweepController:
         from tqdm import tqdm
 
         t0 = time.perf_counter()
-        self.sweep.check_runnable()
         self._open()
         self._recover()
         seed = resume.resume_seed(self.sweep, self.study, self.owner, self.stale_s)
@@ -520,7 +523,7 @@ class SweepController:
             try:
                 live.sink.close()
                 recovery.fail(self.study, live.trial, recovery.INTERRUPTED, "interrupted")
-                self.tracker.end(live.run_id, KILLED, {"flora.state": "FAIL", "flora.error": "interrupted"})
+                self.tracker.end(live.run_id, KILLED, {layout.STATE: "FAIL", layout.ERROR: "interrupted"})
             except Exception:  # noqa: BLE001 - best effort; the next run's stale recovery covers the rest
                 pass
         self._live.clear()
@@ -546,7 +549,7 @@ class SweepController:
             log_parent_summary(self.tracker, self.parent_id, self.study, self.sweep.metric_names,
                                self.sweep.directions, best)
             if status != FINISHED or done >= self.sweep.run_cap:
-                self.tracker.end(self.parent_id, status, {"flora.completed": str(done)})
+                self.tracker.end(self.parent_id, status, {layout.COMPLETED: str(done)})
         except Exception as exc:  # noqa: BLE001 - never hide the sweep's own outcome behind a summary error
             print(f"flora: warning: could not write the sweep summary to MLflow: {exc}", file=sys.stderr)
         from optuna.trial import TrialState
@@ -562,3 +565,15 @@ class SweepController:
                            interrupted=interrupted, run_cap=self.sweep.run_cap,
                            missing=max(0, self.sweep.run_cap - done), given_up=gone,
                            unit="grid points" if self.sweep.method in ("grid", "bruteforce") else "trials")
+
+
+def _undefined_why(metric: str, results: list[dict]) -> str:
+    """Why a chance-normalised objective is NaN (docs/metrics.md): its denominator is ψ0's margin over chance."""
+    if metric.split("/")[-1] not in ("retention", "style_gain"):
+        return ""
+    key = "pref_acc/original" if metric.endswith("retention") else "pref_acc/target"
+    scores = [r.get("psi0", {}).get("metrics", {}).get(key) for r in results]
+    shown = ", ".join(f"{x:.3f}" for x in scores if isinstance(x, float))
+    return (f": it is normalised by ψ0's margin over chance, and ψ0 orders its held-out pairs at or below chance "
+            f"({key} {shown or 'unknown'}); pretrain ψ0 on more labels (psi0.queries) or a larger bank (bank.steps)")
+

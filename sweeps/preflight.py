@@ -130,7 +130,7 @@ def _existing_head(path: Path, what: str, url: str, kind: str, read) -> bytes | 
 
 def _check_creatable(path: Path, what: str, url: str) -> None:
     """``path`` does not exist: its nearest existing ancestor must be a writable directory. Creates nothing."""
-    from flora.cli import creation_blocker
+    from flora.files import creation_blocker
 
     blocker = creation_blocker(path)
     if blocker:

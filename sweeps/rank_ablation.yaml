@@ -1,5 +1,6 @@
 # LoRA rank ablation (paper Fig. 6): r in {2, 8, 16, 32} at a fixed alpha of 16, as in the paper's code,
-# where alpha stays 16 and the LoRA scale is 16 / r (algorithms.md §5). Adaptation vs retention, 3 seeds.
+# where alpha stays 16 and the LoRA scale is 16 / r (docs/reference-notes.md, 'LoRA in FLoRA').
+# Adaptation vs retention, 3 seeds.
 name: rank-ablation
 description: FLoRA rank ablation on walker-walk (paper Fig. 6), offline tier
 mode: offline

@@ -29,8 +29,9 @@ from __future__ import annotations
 
 import itertools
 from typing import Any, Callable
+from orchestration import store_layout as layout
 
-FAIL_KIND, INTERRUPTS = "flora.fail", "flora.interrupts"
+FAIL_KIND, INTERRUPTS = layout.FAIL_KIND, layout.INTERRUPTS
 INTERRUPTED, FAILED, FINAL = "interrupted", "failed", "final"
 LOST = "lost: its controller stopped"
 
@@ -62,7 +63,7 @@ def fail(study, trial, kind: str, error: str) -> bool:
     """Tell ``trial`` (a Trial or a FrozenTrial) FAIL, recording why; False if it was already finished."""
     from optuna.trial import TrialState
 
-    for key, value in ((FAIL_KIND, kind), ("flora.error", error[:2000])):
+    for key, value in ((FAIL_KIND, kind), (layout.ERROR, error[:2000])):
         try:  # through the storage: a FrozenTrial has no setter, and a Trial's would also work
             study._storage.set_trial_user_attr(trial._trial_id, key, value)
         except Exception:  # noqa: BLE001 - finished meanwhile; safe_tell below decides
@@ -182,6 +183,6 @@ def fail_counts(trials: list) -> tuple[int, int]:
     from optuna.trial import TrialState
 
     fails = [t for t in trials if t.state == TrialState.FAIL]
-    interrupted = sum(t.user_attrs.get(FAIL_KIND) == INTERRUPTED or bool(t.user_attrs.get("flora.withdrawn"))
+    interrupted = sum(t.user_attrs.get(FAIL_KIND) == INTERRUPTED or bool(t.user_attrs.get(layout.WITHDRAWN))
                       for t in fails)
     return len(fails) - interrupted, interrupted

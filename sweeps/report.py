@@ -1,5 +1,5 @@
 """Sweep summaries: the best trials or Pareto set as rows, CSV text, hypervolume history, and the
-text the CLI prints (issue #5, items 3-4; orchestration.md §5.2 "pareto.csv", "hypervolume history").
+text the CLI prints (docs/reference-notes.md, 'MLflow layout').
 Used by the controller (parent-run artifacts) and by ``flora sweep status|pareto``.
 """
 
@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from statistics import fmean as _mean
+from orchestration import store_layout as layout
 
 
 @dataclass
@@ -135,11 +136,11 @@ def best_rows(study, metric_names: list[str], top: int = 10) -> list[dict]:
         chosen = sorted(study.best_trials, key=lambda t: t.number)
     else:
         sign = -1.0 if study.direction.name == "MAXIMIZE" else 1.0
-        fresh = [t for t in done if "flora.reused_from" not in t.user_attrs]
+        fresh = [t for t in done if layout.REUSED_FROM not in t.user_attrs]
         chosen = sorted(fresh, key=lambda t: (sign * t.value, t.number))[:top]
     rows = []
     for t in chosen:
-        if "flora.reused_from" in t.user_attrs:  # the same computation as an earlier trial: list that one
+        if layout.REUSED_FROM in t.user_attrs:  # the same computation as an earlier trial: list that one
             continue
         row = {"number": t.number, **dict(zip(metric_names, t.values))}
         row.update({f"params.{k}": v for k, v in sorted(t.params.items())})
@@ -220,7 +221,7 @@ def format_table(rows: list[dict], metric_names: list[str]) -> str:
 
 
 def dashboard_commands(storage_url: str, tracking_uri: str) -> str:
-    """The exact commands to browse this sweep (issue #5, item 4)."""
+    """The exact commands to browse this sweep."""
     lines = [f"  mlflow ui --backend-store-uri {tracking_uri}"]
     if storage_url.startswith("journal://"):
         lines.append(f"  optuna-dashboard {storage_url[len('journal://'):]}")

@@ -1,6 +1,6 @@
 """The study's lifecycle: storage, create-or-resume, spec hash, staleness, heartbeats.
 
-``flora sweep run`` is idempotent (orchestration.md §4.3, "resume routine"): every start
+``flora sweep run`` is idempotent (docs/reference-notes.md, 'Resume routine'): every start
 
 1. opens (or creates) the study; the spec hash lives in the study's user attrs and a changed spec is
    refused unless ``--force`` (:class:`SpecChanged`, exit 2);
@@ -8,7 +8,7 @@
    with identical params; an interrupted trial always, at no cost to its ``max_retries`` (sweeps.recovery);
 3. leaves COMPLETE and PRUNED trials alone.
 
-Ask-and-tell has no Optuna heartbeat (orchestration.md §3.2), so we keep our own in trial user attrs:
+Ask-and-tell has no Optuna heartbeat (docs/reference-notes.md, 'Optuna'), so we keep our own in trial user attrs:
 ``flora.owner`` (host, pid, process start time, a random token) and ``flora.heartbeat`` (epoch seconds),
 refreshed by each controller for its own in-flight trials. A RUNNING trial is stale when its owner is a
 dead process on this host, or its heartbeat is older than ``stale_s``. A second live controller's trials
@@ -25,16 +25,16 @@ import time
 import uuid
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from flora.errors import FloraError
+from orchestration import store_layout as layout
 
-DEFAULT_STORAGE = "sqlite:///.flora/optuna.db"
-DEFAULT_TRACKING_URI = "sqlite:///mlflow.db"
+DEFAULT_STORAGE, DEFAULT_TRACKING_URI = layout.DEFAULT_STORAGE, layout.DEFAULT_TRACKING_URI
 HEARTBEAT_S = 10.0
 STALE_S = 120.0
-SPEC_SHA = "flora.spec_sha"
-OWNER, BEAT = "flora.owner", "flora.heartbeat"
+SPEC_SHA = layout.SPEC_SHA
+OWNER, BEAT = layout.OWNER, layout.HEARTBEAT
 
 
 class SpecChanged(FloraError):
@@ -45,7 +45,7 @@ class SpecChanged(FloraError):
 # Storage
 
 def resolve_url(cli: str | None, env_var: str, spec_value: str | None, default: str) -> str:
-    """Precedence: CLI flag > environment variable > the spec's key > built-in default (issue #5, item 1).
+    """Precedence: CLI flag > environment variable > the spec's key > built-in default.
     Relative sqlite paths become absolute, so the printed dashboard commands work from anywhere."""
     url = cli or os.environ.get(env_var) or spec_value or default
     return absolute_sqlite(url)
@@ -75,14 +75,14 @@ def make_storage(url: str):
         db = url[len("sqlite:///"):]
         if db and ":memory:" not in db:
             tune_sqlite(db)  # WAL + synchronous=NORMAL: commits without an fsync each
-        # orchestration.md §4.3: a 30 s busy timeout instead of "database is locked".
+        # a 30 s busy timeout instead of "database is locked" (a second reader or controller waits).
         return first_contact(lambda: optuna.storages.RDBStorage(url, engine_kwargs={"connect_args": {"timeout": 30}}),
                              url)
     return first_contact(lambda: optuna.storages.RDBStorage(url, engine_kwargs={"pool_pre_ping": True}), url)
 
 
 def make_sampler(sweep, seed: int | None = None):
-    """Seeded samplers; grid/bruteforce enumerate the parameter values (orchestration.md §4.3).
+    """Seeded samplers; grid/bruteforce enumerate the parameter values, so the evaluated set is fixed.
 
     ``seed`` replaces ``sweep.seed`` for the history-driven samplers (see :func:`resume_seed`); grid and
     bruteforce always keep ``sweep.seed``: GridSampler maps trial numbers to a seed-shuffled grid, so
@@ -105,7 +105,8 @@ def make_sampler(sweep, seed: int | None = None):
         if sweep.method == "random":
             return s.RandomSampler(seed=seed)
         if sweep.method == "grid":
-            return s.GridSampler(grid(list(sweep.dims)), seed=sweep.seed)
+            # a grid sweep's dimensions are all finite (parse_spec checks it), so grid() is never None here
+            return s.GridSampler(cast("dict[str, list]", grid(list(sweep.dims))), seed=sweep.seed)
         return s.BruteForceSampler(seed=sweep.seed)
 
 
@@ -169,8 +170,8 @@ def open_study(sweep, storage, force: bool = False):
                               f"hash {stored}, this file {sweep.sha}); rerun with --force to continue the study with "
                               "the new spec, or give the sweep a new name")
         _check_compatible(sweep, study)
-        history = list(study.user_attrs.get("flora.spec_sha_history", [])) + [stored]
-        study.set_user_attr("flora.spec_sha_history", history)
+        history = list(study.user_attrs.get(layout.SPEC_SHA_HISTORY, [])) + [stored]
+        study.set_user_attr(layout.SPEC_SHA_HISTORY, history)
         study.set_user_attr(SPEC_SHA, sweep.sha)
         _set_metric_names(study, sweep.metric_names)
     return study

@@ -1,7 +1,7 @@
-"""The search space of a sweep: W&B-shaped parameter definitions -> Optuna distributions (issue #5, item 1).
+"""The search space of a sweep: W&B-shaped parameter definitions -> Optuna distributions.
 
 A spec's ``parameters`` maps dotted TrialConfig paths (``adapter.rank``, ``query.budget``, ``method``)
-to one definition each, in either vocabulary (orchestration.md §5.1):
+to one definition each, in either vocabulary (docs/reference-notes.md, 'Sweep YAML and CLI'):
 
 * W&B: ``{value: x}``, ``{values: [...]}``, or ``{distribution: D, min, max, q}`` with D one of
   ``constant``, ``categorical``, ``int_uniform``, ``uniform``, ``q_uniform``, ``log_uniform_values``
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Mapping
+from typing import Any, Iterator, Mapping, cast
 
 from flora.errors import ConfigError
 
@@ -85,8 +85,10 @@ class Dimension:
         if self.kind == "categorical":
             return list(self.choices)
         if self.kind == "int" and not self.log:
+            assert self.low is not None and self.high is not None  # int/float dimensions come from _range
             return list(range(int(self.low), int(self.high) + 1, int(self.step or 1)))
         if self.kind == "float" and self.step:
+            assert self.low is not None and self.high is not None  # int/float dimensions come from _range
             n = int(round((self.high - self.low) / self.step))
             return [round(self.low + i * self.step, 12) for i in range(n + 1)]
         return None
@@ -98,8 +100,10 @@ class Dimension:
         if self.kind == "categorical":
             return len(self.choices)
         if self.kind == "int" and not self.log:
+            assert self.low is not None and self.high is not None  # int/float dimensions come from _range
             return (int(self.high) - int(self.low)) // int(self.step or 1) + 1
         if self.kind == "float" and self.step:
+            assert self.low is not None and self.high is not None  # int/float dimensions come from _range
             return int(round((self.high - self.low) / self.step)) + 1
         return None
 
@@ -316,7 +320,7 @@ def grid(dims: list[Dimension]) -> dict[str, list] | None:
 def grid_size(dims: list[Dimension]) -> int | None:
     """Points of the grid, or None if some searched dimension is continuous; counted, never built."""
     counts = [d.grid_count() for d in searched(dims)]
-    return None if None in counts else math.prod(counts)
+    return None if None in counts else math.prod(cast("list[int]", counts))  # no None left
 
 
 def resolve(base: Mapping[str, Any], dims: list[Dimension], params: Mapping[str, Any], seed: int | None = None,
@@ -381,11 +385,10 @@ def apply_cases(base: Mapping[str, Any], overrides: Mapping[str, Any],
 def effective_key(configs: list) -> str:
     """Hash of what a trial computes, for the replicate TrialConfigs of one trial.
 
-    Fields the resolved method never reads are dropped, so grid points that differ only there are
-    recognised as one computation (sweeps.controller reuses the result, tagged ``flora.reused_from``):
-    a full fine-tune ignores ``adapter.rank/alpha/targets``; ``scheme.surf_*`` matter only for SURF and
-    ``scheme.cotrain_weight`` only for co-training; ``method``/``adapter.kind``/``scheme.kind`` collapse
-    to the resolved (adapter, scheme) pair. These follow flora/config.py and flora/trial.py as of issue #5.
+    Fields the resolved method never reads (:meth:`flora.config.TrialConfig.unread_fields`) are dropped, so grid
+    points that differ only there are recognised as one computation (sweeps.controller reuses the result, tagged
+    ``flora.reused_from``); ``method``/``adapter.kind``/``scheme.kind`` collapse to the resolved (adapter, scheme)
+    pair.
     """
     import hashlib
     import json
@@ -395,15 +398,8 @@ def effective_key(configs: list) -> str:
     rows = []
     for cfg in configs:
         flat = flatten(to_dict(cfg))
-        for k in ("method", "adapter.kind", "scheme.kind"):
+        for k in ("method", "adapter.kind", "scheme.kind", *cfg.unread_fields()):
             flat.pop(k, None)
         flat["adapter.resolved"], flat["scheme.resolved"] = cfg.adapter_kind, cfg.scheme_kind
-        if cfg.adapter_kind != "lora":
-            for k in ("adapter.rank", "adapter.alpha", "adapter.targets"):
-                flat.pop(k, None)
-        for k in list(flat):
-            if (k.startswith("scheme.surf_") and cfg.scheme_kind != "surf") or \
-                    (k == "scheme.cotrain_weight" and cfg.scheme_kind != "cotrain"):
-                flat.pop(k)
         rows.append(flat)
     return hashlib.sha256(json.dumps(rows, sort_keys=True, default=str).encode()).hexdigest()[:16]

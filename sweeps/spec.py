@@ -1,6 +1,6 @@
-"""Sweep specs: YAML -> a fully validated :class:`Sweep`, before anything is written (issue #5, item 1).
+"""Sweep specs: YAML -> a fully validated :class:`Sweep`, before anything is written.
 
-The YAML is W&B-shaped and maps onto Optuna (orchestration.md §5.1)::
+The YAML is W&B-shaped and maps onto Optuna (docs/reference-notes.md, 'Sweep YAML and CLI')::
 
     name: walker-rank            # = Optuna study name; MLflow experiment flora/<env>/<name>
     mode: offline                # offline (flora adapt) | online (flora train: SAC + PEBBLE + Algorithm 1)
@@ -33,7 +33,7 @@ import os
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, cast
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
@@ -42,7 +42,7 @@ from sweeps.limits import SEED_MAX, check_size, replicate_seeds
 from sweeps.space import Dimension, SpecError, grid_size, parse_space, resolve, searched
 
 SAMPLERS = ("tpe", "gp", "nsga2", "random", "grid", "bruteforce")
-# What a trial reports (flora.trial.final_metrics; the online tier: style.md §9 "Metric names").
+# What a trial reports (flora.trial.final_metrics; the online tier: flora.online.trial; docs/metrics.md).
 OFFLINE_METRICS = ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target", "epic/style", "epic/psi0",
                    "retention", "retention_raw", "style_gain", "style_gain_raw", "trainable_params", "labels_used",
                    "wall_s")
@@ -55,7 +55,10 @@ UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage
 # --smoke: tiny sizes (the issue's probe trial); searched size parameters become these constants.
 # SURF's iteration factor and pool shrink too: at its authors' sizes one SURF trial takes minutes.
 _SMOKE_SURF = {"scheme.surf_iter_factor": 20, "scheme.surf_unlabelled_ratio": 2}
-SMOKE_SIZES = {"bank.steps": 3000, "psi0.queries": 50, "query.budget": 20, "query.rounds": 2, "eval.pairs": 100,
+# bank and ψ0 large enough that ψ0 orders held-out original-reward pairs above chance (retention, the usual
+# objective, is undefined otherwise): 10k steps hold out two episodes; measured ψ0 pref_acc/original with 100 labels
+# 0.79 walker, 0.64 cheetah, where 3k steps and 50 labels gave 0.42 and 0.60
+SMOKE_SIZES = {"bank.steps": 10_000, "psi0.queries": 100, "query.budget": 20, "query.rounds": 2, "eval.pairs": 100,
                "eval.epic_transitions": 100, **_SMOKE_SURF}
 # --smoke for online sweeps: a few thousand env steps, two feedback rounds, two eval episodes.
 ONLINE_SMOKE_SIZES = {"online.steps": 3000, "online.seed_steps": 500, "online.unsup_steps": 500,
@@ -156,7 +159,7 @@ class Sweep:
         return hashlib.sha256(json.dumps(body, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
     def env_label(self) -> str:
-        """The <env> of the MLflow experiment flora/<env>/<name> (orchestration.md §5.2)."""
+        """The <env> of the MLflow experiment flora/<env>/<name> (docs/reference-notes.md, 'MLflow layout')."""
         from flora.envs import registry
 
         if any(d.name == "env.name" and d.searched for d in self.dims):
@@ -164,10 +167,6 @@ class Sweep:
         name = {d.name: d.value for d in self.dims if not d.searched}.get("env.name") or \
             self.base.get("env", {}).get("name", "walker-walk")
         return registry.spec(str(name)).name
-
-    def check_runnable(self) -> None:
-        """Raise for specs that validate but cannot run (none left since online trials landed, issue #6)."""
-        return None
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -233,7 +232,7 @@ _ENV = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 
 
 def expand_env(value: str | None, key: str) -> str | None:
-    """``${VAR}`` / ``${VAR:-default}`` (orchestration.md §5.1). An unset VAR without default is an error."""
+    """``${VAR}`` / ``${VAR:-default}``, as in a shell. An unset VAR without default is an error."""
     if value is None:
         return None
 
@@ -260,9 +259,11 @@ def parse_spec(data: Any) -> Sweep:
     # objectives
     if (m.metric is None) == (m.metrics is None):
         raise SpecError("metric", "give exactly one of metric (single objective) or metrics (a list, Pareto)")
-    items = [("metric", m.metric)] if m.metric else [(f"metrics[{i}]", x) for i, x in enumerate(m.metrics)]
+    # metrics is set here: exactly one of metric and metrics is, checked just above
+    items = [("metric", m.metric)] if m.metric else [(f"metrics[{i}]", x)
+                                                       for i, x in enumerate(cast("list[MetricModel]", m.metrics))]
     known = OFFLINE_METRICS if m.mode == "offline" else ONLINE_METRICS
-    objectives = []
+    objectives: list[tuple[str, str]] = []
     for path, x in items:
         name = x.name.removeprefix("final/")
         if name not in known:
@@ -384,8 +385,9 @@ def check_trial_configs(sweep: Sweep, from_resources: bool = False) -> None:
                     # a searched value checked with the other searched parameters at their first values, so
                     # that symbolic values (translated by cases) are always resolved; a range's first value
                     # is its low end (its grid is never built: an int range may hold 10^12 values)
-                    others = {o.name: o.low if o.kind in ("int", "float") else o.grid_values()[0] for o in srch
-                              if o is not d}
+                    # (constant and categorical dimensions always have grid values)
+                    others = {o.name: o.low if o.kind in ("int", "float") else cast(list, o.grid_values())[0]
+                              for o in srch if o is not d}
                     _build(sweep.base, consts, {**others, **params}, seed, sweep.cases)
                 else:
                     _build(sweep.base, consts if d.searched else [d], params, seed)
@@ -448,7 +450,7 @@ def _why(exc: ConfigError, name: str, value: Any) -> str:
 # --smoke
 
 def smoke(sweep: Sweep) -> Sweep:
-    """The same sweep shrunk to 2 tiny trials (issue #5, item 5): study ``<name>-smoke``, one seed,
+    """The same sweep shrunk to 2 tiny trials (CI runs every bundled spec so): study ``<name>-smoke``, one seed,
     run_cap 2, tiny bank/ψ0/budget/eval sizes; searched size parameters become those constants."""
     sizes = ONLINE_SMOKE_SIZES if sweep.mode == "online" else SMOKE_SIZES
     dims = []

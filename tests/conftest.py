@@ -20,6 +20,16 @@ def pytest_configure(config):
         pass
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Back to one torch thread before every test: a learner built with ``threads=N`` sets it process-wide."""
+    try:
+        import torch
+    except ImportError:  # pragma: no cover
+        return
+    torch.set_num_threads(1)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
@@ -52,7 +62,7 @@ def tiny_trial() -> dict:
     return copy.deepcopy(TINY_TRIAL)
 
 
-# Tiny online trial (issue #6): 1.5k env steps of SAC + PEBBLE on walker with the paper authors' ψ0.
+# Tiny online trial: 1.5k env steps of SAC + PEBBLE on walker with the paper authors' ψ0.
 # The paper authors' walker ψ0 ships with flora (flora/data/psi0/authors-walker) and loads by name.
 REFERENCE_WALKER = "authors/walker"
 TINY_ONLINE = {

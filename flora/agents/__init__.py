@@ -1,4 +1,5 @@
-"""Online RL parts (issue #6): SAC, its replay buffer, PEBBLE's state-entropy reward, the numpy eval policy.
+"""Online RL parts: SAC, its replay buffer, PEBBLE's state-entropy reward, the numpy eval policy.
 
-Plain torch/numpy; no ray, mlflow or optuna (style rule 1). The online trial that uses them is flora.online.
+Plain torch/numpy; no ray, mlflow or optuna (the core runs in one process). The online trial that uses them
+is flora.online.
 """

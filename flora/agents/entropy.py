@@ -78,6 +78,7 @@ def knn_distance(x: torch.Tensor, buffer: torch.Tensor, k: int = 5, chunk: int =
         if rows is None:
             idx = torch.arange(n).expand(b, n)
         else:
+            assert tile is not None  # allocated whenever rows is
             xc = xq - centre
             mins = torch.empty(b, body // g)
             for s in range(0, body, chunk):

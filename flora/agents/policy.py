@@ -1,7 +1,7 @@
-"""The deterministic SAC policy in numpy only, for evaluation workers (issue #6, item 5).
+"""The deterministic SAC policy in numpy only, for evaluation workers.
 
 Env workers evaluate the agent in processes apart from the training env; what crosses to them is the
-actor's weights as numpy arrays (:meth:`flora.agents.sac.SAC.actor_numpy`, style rule 7), and they
+actor's weights as numpy arrays (:meth:`flora.agents.sac.SAC.actor_numpy`), and they
 need neither torch threads nor an RNG to act.
 """
 

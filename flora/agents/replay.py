@@ -18,12 +18,24 @@ Shapes: N = capacity, D_o / D_a = observation / action sizes. All storage is flo
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import torch
 
 from flora.types import PairBatch, SegmentBatch
+
+
+class ReplayBatch(NamedTuple):
+    """A batch of transitions, tensors inside the agent: obs (B, D_o), act (B, D_a), reward (B,) (None in PEBBLE's
+    unsupervised phase until the agent computes its state-entropy reward), next_obs (B, D_o), not_done (B,) with 0
+    only at true terminals (time-limit ends bootstrap)."""
+
+    obs: torch.Tensor
+    act: torch.Tensor
+    reward: torch.Tensor | None
+    next_obs: torch.Tensor
+    not_done: torch.Tensor
 
 
 class ReplayBuffer:
@@ -122,7 +134,7 @@ class ReplayBuffer:
         return n
 
     # ------------------------------------------------------------------ sampling
-    def sample(self, batch: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    def sample(self, batch: int, gen: torch.Generator) -> ReplayBatch:
         """A uniform batch of ready rows: obs, act, reward, next_obs, not_done."""
         n = self.ready
         if n < 1:
@@ -130,15 +142,13 @@ class ReplayBuffer:
         idx = torch.randint(0, n, (batch,), generator=gen)
         if self.total > self.capacity:
             idx = (idx + (self.total - self.size)) % self.capacity
-        return {"obs": self.obs[idx], "act": self.act[idx], "reward": self.reward[idx],
-                "next_obs": self.next_obs[idx], "not_done": self.not_done[idx]}
+        return ReplayBatch(self.obs[idx], self.act[idx], self.reward[idx], self.next_obs[idx], self.not_done[idx])
 
-    def sample_any(self, batch: int, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    def sample_any(self, batch: int, gen: torch.Generator) -> ReplayBatch:
         """A uniform batch of *stored* rows, labelled or not, without rewards: PEBBLE's unsupervised phase
         computes its own (state entropy) for them."""
         idx = torch.randint(0, self.size, (batch,), generator=gen)
-        return {"obs": self.obs[idx], "act": self.act[idx], "next_obs": self.next_obs[idx],
-                "not_done": self.not_done[idx]}
+        return ReplayBatch(self.obs[idx], self.act[idx], None, self.next_obs[idx], self.not_done[idx])
 
     # ------------------------------------------------------------------ preference queries
     def episodes(self) -> list[tuple[int, int, int]]:

@@ -1,9 +1,9 @@
-"""Soft Actor-Critic as PEBBLE runs it (algorithms.md §4), written for small nets on a CPU.
+"""Soft Actor-Critic as PEBBLE runs it (docs/reference-notes.md, 'SAC'), written for small nets on a CPU.
 
 The contract the online trial relies on (:class:`SAC`):
 
 * ``act(obs (D_o,), deterministic) -> (D_a,)`` float32 in [-1, 1]; sampling draws from the agent's
-  own torch Generator (style rule 6), the deterministic action is ``tanh(mu)`` (the reference's eval).
+  own torch Generator (never the global RNG), the deterministic action is ``tanh(mu)`` (the reference's eval).
 * ``update(batch: dict of tensors) -> dict[str, float]`` one gradient step on critic, actor and
   temperature; ``batch`` = ``obs (B, D_o)``, ``act (B, D_a)``, ``reward (B,)``, ``next_obs (B, D_o)``,
   ``not_done (B,)`` where time-limit ends count as *not done* (the reference's ``not_done_no_max``).
@@ -33,6 +33,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from flora.hardware import use_bf16
+from flora.agents.replay import ReplayBatch
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # reference sac.yaml; tanh-squashed into the range
 
@@ -167,9 +168,10 @@ class SAC:
         return a[0].numpy().astype(np.float32)
 
     # ------------------------------------------------------------------ learning
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
-        obs, act, rew = batch["obs"], batch["act"], batch["reward"]
-        next_obs, not_done = batch["next_obs"], batch["not_done"]
+    def update(self, batch: ReplayBatch) -> dict[str, float]:
+        obs, act, rew, next_obs, not_done = batch
+        if rew is None:
+            raise ValueError("SAC update needs rewards: set the batch's reward (PEBBLE's unsupervised phase does)")
         p = self.p
         alpha = self.alpha.detach()
         with self._autocast():
@@ -191,7 +193,7 @@ class SAC:
         actor_loss.backward()
         self.actor_opt.step()
 
-        # reference alpha loss uses α, not log α (algorithms.md §4)
+        # the reference's α loss uses α, not log α (docs/reference-notes.md, 'SAC')
         alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
         self.alpha_opt.zero_grad(set_to_none=True)
         alpha_loss.backward()
@@ -226,6 +228,6 @@ class SAC:
         self.updates = int(state["updates"])
 
     def actor_numpy(self) -> dict[str, np.ndarray]:
-        """The actor's weights as numpy arrays: what crosses to evaluation workers (style rule 7)."""
+        """The actor's weights as numpy arrays: what crosses to evaluation workers (no tensors cross)."""
         return {k: v.detach().numpy().copy() for k, v in self.actor.state_dict().items()}
 

@@ -24,16 +24,16 @@ import math
 import os
 import shlex
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Sequence, cast
 
 import numpy as np
 
 from flora.cache import file_sha256
 from flora.errors import ConfigError, DataError
+from flora.files import write_bytes, write_text
 
 FORMAT = 1
 MANIFEST = "manifest.json"
@@ -62,21 +62,6 @@ def default_dir(env: str) -> Path:
     return DATA_DIR / name
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; shipped package data must be readable by everyone
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save_actor(path: Path, weights: dict[str, np.ndarray]) -> str:
     """Write actor weights as safetensors (fp32, C-contiguous) atomically; returns the file's sha256."""
     from safetensors.numpy import save
@@ -87,7 +72,7 @@ def save_actor(path: Path, weights: dict[str, np.ndarray]) -> str:
             raise DataError(f"actor weight {k} for {path} is not finite; refusing to save it")
     data = save(arrays, metadata={"format": str(FORMAT), "kind": "flora-sac-actor"})
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, data)
+    write_bytes(path, data)
     return hashlib.sha256(data).hexdigest()
 
 
@@ -181,7 +166,7 @@ def load_snapshots(directory: str | os.PathLike, env: str) -> list[Snapshot]:
 def write_manifest(directory: str | os.PathLike, manifest: dict[str, Any]) -> Path:
     """Write ``manifest`` as ``directory/manifest.json`` atomically; returns its path."""
     path = Path(directory) / MANIFEST
-    _atomic_write(path, (json.dumps(manifest, indent=1) + "\n").encode())
+    write_text(path, json.dumps(manifest, indent=1) + "\n")
     return path
 
 
@@ -243,7 +228,7 @@ def train_snapshots(env: str, steps: int, snapshot_steps: Sequence[int], out: st
     every gcd of the positive snapshot steps (the trial evaluates on a fixed period); each snapshot
     records the mean ``eval/original_return`` of ``eval_episodes`` deterministic episodes.
     """
-    from flora.cli import _parse_sets
+    from flora.config import parse_sets
     from flora.config import to_dict, trial_config
     from flora.envs import registry
     from flora.online.trial import OnlineTrial
@@ -256,7 +241,7 @@ def train_snapshots(env: str, steps: int, snapshot_steps: Sequence[int], out: st
     period = math.gcd(*positive)
     cfg = trial_config({"mode": "online", "env": {"name": task.name}, "seed": int(seed), "agent": {"preset": "cpu"},
                         "online": {"reward": "original", "steps": int(steps), "eval_every": period,
-                                   "eval_episodes": int(eval_episodes)}}, **_parse_sets(list(sets)))
+                                   "eval_episodes": int(eval_episodes)}}, **parse_sets(list(sets)))
     fixed = {"mode": (cfg.mode, "online"), "env.name": (cfg.env.name, task.name), "online.reward": (cfg.online.reward, "original"),
              "online.steps": (cfg.online.steps, int(steps)), "online.eval_every": (cfg.online.eval_every, period)}
     for key, (got, want) in fixed.items():  # the snapshot schedule and the reward are this command's to set
@@ -284,7 +269,7 @@ def train_snapshots(env: str, steps: int, snapshot_steps: Sequence[int], out: st
             ev = super()._evaluate()
             if self.step in snaps:
                 name = f"step_{self.step:07d}.safetensors"
-                digest = save_actor(out / name, self.agent.actor_numpy())
+                digest = save_actor(cast(Path, out) / name, self.agent.actor_numpy())  # out = Path(out) above
                 rec = {"step": self.step, "file": name, "sha256": digest,
                        "eval_return": ev["eval/original_return"], "eval_style_return": ev["eval/style_return"]}
                 if "eval/success_rate" in ev:

@@ -1,4 +1,4 @@
-"""The six paper tasks behind one gymnasium-style interface (issue #2).
+"""The six paper tasks behind one gymnasium-style interface.
 
 ``registry.spec(name)`` is cheap (no MuJoCo import); ``registry.make(name, seed)`` builds the env.
 """

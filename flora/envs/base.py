@@ -1,9 +1,10 @@
-"""The one env interface every flora task implements (issue #2, item 2).
+"""The one env interface every flora task implements.
 
 ``FloraEnv`` is a ``gymnasium.Env`` over a MuJoCo task with
 
 * ``observation_space``: Box float32 ``(task.obs_dim,)``; ``action_space``: Box [-1, 1]^act_dim float32.
-  Actions are mapped affinely onto the simulator's true bounds (algorithms.md §8).
+  Actions are mapped affinely onto the simulator's true bounds, as in the reference
+  (docs/reference-notes.md, 'Environments').
 * ``step(action) -> (obs, reward, terminated, truncated, info)`` where ``reward`` is the task's own
   reward and ``info`` holds ``"original"`` (float, = reward), ``"styles"`` (every style name of the
   task -> float, computed from physics state *after* the step, :mod:`flora.envs.styles`) and
@@ -15,7 +16,8 @@
 
 Subclasses implement :meth:`_reset_sim`, :meth:`step` and :meth:`mj`. The base keeps the
 per-step work small: the action map is precomputed and skipped when the bounds are already
-[-1, 1] (the 1.3x overhead budget of issue #2 leaves ~9 us on cheetah's 30 us step).
+[-1, 1] (a 1.3x overhead budget over the library's own step, bench/envs.py, leaves ~9 us on
+cheetah's 30 us step).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
-"""dm_control suite tasks (walker-walk, cheetah-run, quadruped-walk) as :class:`FloraEnv` (issue #2).
+"""dm_control suite tasks (walker-walk, cheetah-run, quadruped-walk) as :class:`FloraEnv`.
 
-Matches the reference's dmc2gym setup (algorithms.md §8): ``suite.load(domain, task,
+Matches the reference's dmc2gym setup (docs/reference-notes.md, 'Environments'): ``suite.load(domain, task,
 task_kwargs={'random': seed})``, no action repeat (one flora step = one dm_control control step =
 ``n_sub_steps`` physics steps), observation = the ``time_step.observation`` dict concatenated in
 dict order (walker 24, cheetah 17, quadruped 78), actions in [-1, 1] mapped to the true bounds,
@@ -41,7 +41,7 @@ class DMCEnv(FloraEnv):
         super().__init__(task, seed, spec.minimum, spec.maximum)
         physics = self.suite_env.physics
         self.n_sub_steps = int(round(self.suite_env.control_timestep() / physics.timestep()))
-        # Preallocated slices of the concatenated observation, in dict order (algorithms.md §8).
+        # Preallocated slices of the concatenated observation, in dict order (as dmc2gym concatenates it).
         slices, start = [], 0
         for key, s in self.suite_env.observation_spec().items():
             size = int(np.prod(s.shape))

@@ -1,4 +1,4 @@
-"""``flora env list``: the task table as text (issue #2, item 6). Loads no simulator."""
+"""``flora env list``: the task table as text. Loads no simulator."""
 
 from __future__ import annotations
 

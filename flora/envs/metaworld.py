@@ -1,10 +1,11 @@
-"""Meta-World v3 tasks (button-press, button-press-wall, drawer-close) as :class:`FloraEnv` (issue #2).
+"""Meta-World v3 tasks (button-press, button-press-wall, drawer-close) as :class:`FloraEnv`.
 
 The reference builds ``ALL_V2_ENVIRONMENTS[name]()`` with ``_freeze_rand_vec=False`` (a new random
-object/goal every reset) and ``_set_task_called=True``, in a 500-step time limit (algorithms.md §8).
-With metaworld 3.1.1 the names end in ``-v3``. One more flag matters for determinism: without
-``seeded_rand_vec=True`` metaworld draws the object/goal from the *global* ``np.random``
-(``SawyerXYZEnv._get_state_rand_vec``); with it, from ``env.np_random``, which ``env.seed(seed)`` sets.
+object/goal every reset) and ``_set_task_called=True``, in a 500-step time limit
+(docs/reference-notes.md, 'Environments'). With metaworld 3.1.1 the names end in ``-v3``. One more
+flag matters for determinism: without ``seeded_rand_vec=True`` metaworld draws the object/goal from the
+*global* ``np.random`` (``SawyerXYZEnv._get_state_rand_vec``); with it, from ``env.np_random``, which
+``env.seed(seed)`` sets.
 
 Observation: metaworld's 39 floats (hand xyz, gripper, objects, the previous frame of both, and a
 zeroed goal since the env is partially observable), cast to float32. ``info["success"]`` is
@@ -13,10 +14,15 @@ metaworld's flag; ``info["metaworld"]`` is its own info dict, passed by referenc
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, cast
+
 import numpy as np
 
 from flora.envs.base import FloraEnv
 from flora.envs.registry import TaskSpec
+
+if TYPE_CHECKING:
+    from gymnasium.spaces import Box
 
 
 class MetaWorldEnv(FloraEnv):
@@ -34,14 +40,14 @@ class MetaWorldEnv(FloraEnv):
         if name not in ALL_V3_ENVIRONMENTS:
             raise ValueError(f"metaworld has no env {name!r}")
         env = ALL_V3_ENVIRONMENTS[name]()
-        env._freeze_rand_vec = False  # new random object/goal each reset (reference, §8)
+        env._freeze_rand_vec = False  # new random object/goal each reset (as the reference)
         env._set_task_called = True  # no Task object: metaworld asserts one was set otherwise
         env.seeded_rand_vec = True  # draw them from env.np_random, not the global np.random
         env.seed(int(seed))
         if env.max_path_length != task.episode_len:
             raise ValueError(f"{name}: max_path_length {env.max_path_length} != registry episode_len {task.episode_len}")
         self.mw_env = env
-        super().__init__(task, seed, env.action_space.low, env.action_space.high)
+        super().__init__(task, seed, cast("Box", env.action_space).low, cast("Box", env.action_space).high)
         self.n_sub_steps = int(env.frame_skip)
         self._bind_styles()
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """Static facts about a task (algorithms.md §8).
+    """Static facts about a task (docs/reference-notes.md, 'Environments').
 
     Attributes:
       name: canonical name (``walker-walk``); suite: ``dm_control`` or ``metaworld``.

@@ -48,7 +48,10 @@ class SimulatedReward:
         for _ in range(steps):
             a = rng.uniform(-1.0, 1.0, self.spec.act_dim).astype(np.float32)
             nxt, r, terminated, truncated, _ = self.env.step(a)
-            obs_l.append(obs), act_l.append(a), nxt_l.append(nxt), rew_l.append(r)
+            obs_l.append(obs)
+            act_l.append(a)
+            nxt_l.append(nxt)
+            rew_l.append(r)
             self._save(nxt)
             obs = nxt
             if terminated or truncated:

@@ -1,13 +1,13 @@
-"""Style rewards: named, documented functions of MuJoCo physics state (issue #2, item 3).
+"""Style rewards: named, documented functions of MuJoCo physics state.
 
 The reference defines every style as a raw observation index inside ``get_custom_reward(next_obs)``
-(algorithms.md §2.3), which hides what is rewarded and silently applies the Meta-World style to any
-other env (§9, item 10). Here each style is an explicit function of the physics *after* the step,
-looked up by name in :data:`STYLES`; the names are the ones in ``flora.envs.registry.TASKS``.
+(docs/reference-notes.md, 'Style rewards'), which hides what is rewarded and silently applies the
+Meta-World style to any other env. Here each style is an explicit function of the physics *after* the
+step, looked up by name in :data:`STYLES`; the names are the ones in ``flora.envs.registry.TASKS``.
 
 Every entry of :data:`STYLES` is a *binder*: ``binder(model) -> value(data) -> float``. Binding
 resolves body, geom and joint names to indices once per model, so the per-step call is one array
-read (the env wrapper calls it every step and must stay within 1.3x of the library step, issue #2).
+read (the env wrapper calls it every step and must stay within 1.3x of the library step, bench/envs.py).
 ``model``/``data`` are the raw ``mujoco.MjModel``/``mujoco.MjData`` (dm_control: ``physics.model.ptr``
 and ``physics.data.ptr``; Meta-World: ``env.model``/``env.data``).
 
@@ -41,7 +41,7 @@ def walker_height(model: mujoco.MjModel) -> StyleValue:
     """``walker/height``: world z of the torso body frame, in metres (linear in the torso height).
 
     FLoRA's walker style table row, made explicit: the paper asks the walker to change its height;
-    algorithms.md §2.3 shows the reference used ``obs[0]`` instead (see ``walker/upright``). Equals
+    docs/reference-notes.md, 'Style rewards': the reference used ``obs[0]`` instead (see ``walker/upright``). Equals
     ``physics.named.data.xpos['torso', 'z']`` = ``physics.torso_height()`` (standing ~1.3, fallen ~0.1).
     """
     torso = _id(model, mujoco.mjtObj.mjOBJ_BODY, "torso", "walker/height")
@@ -51,8 +51,8 @@ def walker_height(model: mujoco.MjModel) -> StyleValue:
 def walker_upright(model: mujoco.MjModel) -> StyleValue:
     """``walker/upright``: cos(torso pitch) in [-1, 1]; 1 upright, -1 upside down.
 
-    The reference's walker style ``obs[0]`` = ``orientations[0]`` = torso xmat ``xx`` (algorithms.md
-    §2.3). The walker is planar (pitch about y only), so ``xx`` = ``zz`` = cos(pitch); we read ``zz``,
+    The reference's walker style ``obs[0]`` = ``orientations[0]`` = torso xmat ``xx`` (docs/reference-notes.md,
+    'Style rewards'). The walker is planar (pitch about y only), so ``xx`` = ``zz`` = cos(pitch); we read ``zz``,
     which is ``physics.torso_upright()``.
     """
     torso = _id(model, mujoco.mjtObj.mjOBJ_BODY, "torso", "walker/upright")
@@ -67,7 +67,7 @@ def cheetah_head_height(model: mujoco.MjModel) -> StyleValue:
 
     The cheetah has no head body: ``head`` is a capsule geom on the torso body (cheetah.xml), so
     this reads ``geom_xpos``. It rises when the cheetah rears up and falls when it noses down
-    (FLoRA paper style table; algorithms.md §2.3 for the reference's ``rootz`` variant).
+    (FLoRA paper style table; docs/reference-notes.md, 'Style rewards', for the reference's ``rootz`` variant).
     """
     head = _id(model, mujoco.mjtObj.mjOBJ_GEOM, "head", "cheetah/head_height")
     return lambda data: float(data.geom_xpos[head, 2])
@@ -76,8 +76,8 @@ def cheetah_head_height(model: mujoco.MjModel) -> StyleValue:
 def cheetah_rootz(model: mujoco.MjModel) -> StyleValue:
     """``cheetah/rootz``: qpos of the ``rootz`` slide joint (torso height offset from 0.7 m).
 
-    The reference's cheetah style ``obs[0]`` = ``position[0]`` = qpos ``rootz`` (algorithms.md §2.3;
-    ``rootx`` is not in the observation). Kept so the reference setting can be reproduced.
+    The reference's cheetah style ``obs[0]`` = ``position[0]`` = qpos ``rootz`` (docs/reference-notes.md,
+    'Style rewards'; ``rootx`` is not in the observation). Kept so the reference setting can be reproduced.
     """
     joint = _id(model, mujoco.mjtObj.mjOBJ_JOINT, "rootz", "cheetah/rootz")
     adr = int(model.jnt_qposadr[joint])
@@ -90,7 +90,7 @@ def cheetah_rootz(model: mujoco.MjModel) -> StyleValue:
 def quadruped_torso_height(model: mujoco.MjModel) -> StyleValue:
     """``quadruped/torso_height``: world z of the torso body frame, in metres.
 
-    algorithms.md §2.3 notes the reference's quadruped ``obs[0]`` is the hinge angle of
+    docs/reference-notes.md, 'Style rewards': the reference's quadruped ``obs[0]`` is the hinge angle of
     ``yaw_front_left`` (a single hip-yaw angle, probably unintended); we use the torso height,
     the quadruped analogue of the walker height style, as the paper's table intends.
     """
@@ -104,7 +104,7 @@ def quadruped_torso_height(model: mujoco.MjModel) -> StyleValue:
 def metaworld_hand_x(model: mujoco.MjModel) -> StyleValue:
     """``metaworld/hand_x``: min(hand_x, 0), hand_x = world x of the Sawyer ``hand`` body (metres).
 
-    The reference's Meta-World style is ``min(obs[0], 0)`` (algorithms.md §2.3): it penalises the
+    The reference's Meta-World style is ``min(obs[0], 0)`` (docs/reference-notes.md, 'Style rewards'): it penalises the
     end effector left of x = 0 and is 0 otherwise (range about [-0.5, 0]). In metaworld 3.1.1,
     ``obs[0:3]`` is ``data.body('hand').xpos`` clipped to the hand space; we read the body directly.
     """

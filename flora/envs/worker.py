@@ -1,10 +1,10 @@
-"""EnvWorker: one task plus a behaviour policy, rolled out into frozen trajectories (issue #2, item 4).
+"""EnvWorker: one task plus a behaviour policy, rolled out into frozen trajectories.
 
-A plain class: ``orchestration/actors.py`` wraps it with ``ray.remote`` (style rule 1, as RLlib's
+A plain class: ``orchestration/actors.py`` wraps it with ``ray.remote`` (as RLlib's
 EnvRunnerGroup does); it never imports ray. Its messages are :class:`flora.types.Trajectory`
-objects of numpy arrays, so they pickle cleanly (style rule 8).
+objects of numpy arrays, so they pickle cleanly.
 
-Seeding (style rule 7, :mod:`flora.seeding`): the worker's physics seed is
+Seeding (:mod:`flora.seeding`): the worker's physics seed is
 ``child_seed(seed, "env", worker_index)``, which evaluation episodes use. Each ``collect`` call reseeds the
 physics from ``(collect seed, "collect")`` and the policy from ``(collect seed, "policy")``: its result depends
 only on the task and the call's arguments, never on which worker runs it or on earlier calls. So a bank is the

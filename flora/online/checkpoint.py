@@ -1,4 +1,4 @@
-"""Checkpoints of an online run (issue #6, item 6; the reference saves only at the end, algorithms.md §9.15).
+"""Checkpoints of an online run, so ``--resume`` continues it (the reference saves only at the end).
 
 A checkpoint is one directory ``RUN_DIR/checkpoint`` holding
 
@@ -21,7 +21,7 @@ import json
 import os
 import shutil
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -46,7 +46,8 @@ def save(run_dir: Path, meta: dict[str, Any], agent_state: dict, adapter: dict[s
     tmp.mkdir()
     save_tree(tmp / "agent", agent_state)
     if adapter is not None:
-        np.savez(tmp / "adapter.npz", **adapter)
+        # dict[str, Any]: numpy's stub lets a **dict[str, ndarray] fill savez's allow_pickle: bool
+        np.savez(tmp / "adapter.npz", **cast(dict[str, Any], adapter))
     if prefs is not None and len(prefs):
         save_preferences(tmp / "preferences.npz", prefs)
     if buffer_state is not None:

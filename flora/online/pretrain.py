@@ -1,12 +1,14 @@
-"""ψ0 online: PEBBLE on the task's own reward (issue #6, item 4).
+"""ψ0 online: PEBBLE on the task's own reward, the online source of :mod:`flora.pretrain`'s ψ0.
 
-``pretrain_online(cfg, out)`` runs one online trial with
+``pretrain_online(cfg, out)`` runs one online trial whose feedback rounds (the preference loop of every trial,
+over the replay buffer's recent episodes) train ψ0, with
 
-* a fresh reward ensemble and the full adapter (PEBBLE from scratch: ``psi0.path = scratch``),
-* an oracle that scores the original reward only (``env.style_weight = 0``),
+* a fresh reward ensemble, the full adapter and the supervised scheme (PEBBLE from scratch: ``psi0.path =
+  scratch``, method ``finetune``), so that its learner is :func:`flora.pretrain.psi0_learner_spec`'s,
+* an oracle that scores the original reward only (``env.style_weight = 0``: :func:`flora.pretrain.psi0_teacher_spec`),
 * ``psi0.queries`` labels over ``query.rounds`` rounds and ``psi0.online_steps`` env steps,
-* the trial's agent, schedule and seed steps, seeded by ``bank.seed`` (shared inputs never depend on
-  the trial's ``seed``, as in the offline tier),
+* the trial's agent, schedule and seed steps, seeded by ``bank.seed`` with the streams role ``psi0`` (shared
+  inputs never depend on the trial's ``seed``, as in the offline tier),
 
 and stores in ``out``: the trained ensemble as a flora checkpoint (ψ0), every label it was trained on
 (``d_orig.npz``, which co-training needs), a segment bank of the replay buffer's complete episodes
@@ -18,13 +20,13 @@ cached by content (:func:`psi0_online_dir`).
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from flora import cache
 from flora.config import TrialConfig, to_dict, trial_config
 from flora.metrics import MetricSink
+from flora.pretrain import PSI0_ROLE, save_psi0
 from flora.roles import RoleFactory
 
 SCRATCH = "scratch"  # psi0.path value: a freshly initialised ensemble (PEBBLE from scratch)
@@ -52,13 +54,13 @@ def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = Non
     """Run :func:`pretrain_config`'s trial and write ψ0, D_orig, the bank and the result into ``out``."""
     from flora.online.trial import OnlineTrial
     from flora.preferences.bank import SegmentBank
-    from flora.rewards.checkpoint import save_ensemble_state
 
     pcfg = pretrain_config(cfg)
-    trial = OnlineTrial(pcfg, roles, sink, progress, role="psi0")
+    trial = OnlineTrial(pcfg, roles, sink, progress, role=PSI0_ROLE)
     saved: dict[str, Any] = {}
 
     def keep(t: OnlineTrial) -> None:  # before the trial releases its learner
+        assert t.learner is not None  # pcfg is a learned-reward trial: _build made its learner
         saved["state"] = t.learner.get_state()
         saved["prefs"] = t.learner.labelled_set()
         saved["trajs"] = t.buffer.trajectories()
@@ -70,9 +72,7 @@ def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = Non
     provenance = {"source": "flora pretrain --online", "env": spec.name, "steps": pcfg.online.steps,
                   "queries": pcfg.query.budget, "labels_used": result["labels_used"], "seed": pcfg.seed,
                   "oracle": to_dict(pcfg.oracle), "agent": to_dict(pcfg.agent)}
-    # D_orig goes into the manifest (with its sha256), so a trial reading it later finds it checked
-    save_ensemble_state(out, saved["state"], env=spec.name, obs_dim=spec.obs_dim, act_dim=spec.act_dim,
-                        reward_cfg=pcfg.reward, provenance=provenance, d_orig=saved["prefs"])
+    save_psi0(out, saved["state"], spec, pcfg.reward, provenance, saved["prefs"])
     if saved["trajs"]:
         meta = {"env": spec.name, "source": "replay buffer of flora pretrain --online", "steps": pcfg.online.steps,
                 "seed": pcfg.seed, "policy": "sac"}
@@ -86,7 +86,3 @@ def psi0_online_dir(cfg: TrialConfig, roles: RoleFactory | None = None, progress
     pcfg = pretrain_config(cfg)
     key = cache.key_of("psi0-online", PSI0_LAYOUT, to_dict(pcfg))
     return cache.cached_dir("psi0-online", key, lambda tmp: pretrain_online(cfg, tmp, roles, None, progress))
-
-
-def with_psi0(cfg: TrialConfig, path: Path) -> TrialConfig:
-    return replace(cfg, psi0=replace(cfg.psi0, path=str(path)))

@@ -1,4 +1,4 @@
-"""The online trial (issue #6): SAC + PEBBLE + FLoRA's Algorithm 1 on a live env.
+"""The online trial: SAC + PEBBLE + FLoRA's Algorithm 1 on a live env.
 
 ``OnlineTrial(cfg, roles, sink).run()`` returns the JSON-able result of one run. Like the offline
 :class:`flora.trial.TrialCoordinator` it reaches its reward learner, oracle and evaluation workers
@@ -6,21 +6,22 @@ only through a :class:`flora.roles.RoleFactory`, so the same code runs inline an
 training env, the agent and the replay buffer live here, in the coordinator: one SAC update per env
 step leaves no room for a process hop per step (RLlib's local env runner does the same).
 
-Algorithm 1 (paper; schedule algorithms.md §3), for ``online.reward = learned``:
+Algorithm 1 (FLoRA, Marta, Holk et al. 2025, on PEBBLE's schedule, Lee et al. 2021), for
+``online.reward = learned``:
   1. ``seed_steps`` uniform random actions, no updates;
   2. ``unsup_steps`` of PEBBLE state-entropy pretraining (k-NN reward, :mod:`flora.agents.entropy`);
   3. at ``online.start`` the first feedback round (always uniform sampling, as the reference), then
      relabel the whole buffer, reset the critic and run ``reset_updates`` SAC updates;
-  4. every M steps while budget remains: n queries from the recent episodes, selected, labelled by
-     the oracle (original + style), one learner update through the method's (adapter, scheme),
-     relabel the whole buffer;
+  4. every M steps while budget remains: one :class:`flora.loop.PreferenceLoop` round over the recent
+     episodes (n queries selected, labelled by the oracle (original + style), one learner update through the
+     method's (adapter, scheme)), then relabel the whole buffer;
   5. continue to ``steps``. ψ0 = ``psi0.path`` (frozen under a LoRA adapter), or a fresh ensemble
      (PEBBLE from scratch, full adapter).
 ``original`` / ``target`` rewards skip 2-4 and train SAC on the true reward (the SAC check / the
 upper bound of adaptation).
 
 Evaluation every ``eval_every`` steps runs the deterministic policy in the env workers (never the
-training env, whose RNG stream it would shift; algorithms.md §9.9) and logs
+training env, whose RNG stream it would shift) and logs
 ``eval/original_return``, ``eval/style_return``, ``eval/success_rate`` (percent, Meta-World) and
 ``eval/learned_return`` at x = env step.
 """
@@ -31,7 +32,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -42,12 +43,12 @@ from flora.agents.sac import SAC, SACParams
 from flora.config import PAPER_FEEDBACK_EVERY, TrialConfig, to_dict
 from flora.envs import registry
 from flora.errors import DataError
-from flora.feedback import feedback_round, round_sizes
+from flora.loop import PreferenceLoop, RecentEpisodes, round_sizes
 from flora.metrics import MetricSink, NullSink
 from flora.online import checkpoint as ckpt
 from flora.online.pretrain import SCRATCH, psi0_online_dir
 from flora.rewards.checkpoint import resolve_psi0
-from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory, WorkerSpec
+from flora.roles import InlineRoles, LearnerSpec, Oracle, OracleSpec, RewardLearner, RoleFactory, WorkerSpec
 from flora.seeding import Streams
 
 
@@ -68,6 +69,10 @@ def sac_params(cfg: TrialConfig, obs_dim: int, act_dim: int, suite: str) -> SACP
 class OnlineTrial:
     """One online run. ``run_dir`` (optional) receives checkpoints; ``resume`` continues from its last one."""
 
+    # set in _build: None unless the reward is learned (the oracle also until the first feedback round)
+    learner: RewardLearner | None
+    oracle: Oracle | None
+
     def __init__(self, cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
                  progress: bool = False, run_dir: str | Path | None = None, resume: bool = False,
                  role: str = "trial"):
@@ -76,7 +81,8 @@ class OnlineTrial:
         # never replays the run that pretrained its ψ0 (same SAC init, same random actions).
         self.streams = Streams(cfg.seed, role)
         self.progress, self.resume = progress, resume
-        self.on_finish = None  # optional callback(trial) before the roles are released (pretrain keeps ψ)
+        # optional callback(trial) before the roles are released (pretrain keeps ψ)
+        self.on_finish: Callable[[OnlineTrial], None] | None = None
         self.psi0_dir = ""
         self.run_dir = Path(run_dir) if run_dir else None
         if resume and self.run_dir is None:
@@ -155,6 +161,7 @@ class OnlineTrial:
         return {f"reward/{k}": v for k, v in {**after, **relative_to_psi0(after, self._psi0_scores)}.items()}
 
     def _infer(self, inputs: np.ndarray) -> np.ndarray:
+        assert self.learner is not None  # only called on learned-reward trials
         return np.asarray(self.learner.reward(inputs, bf16=self.cfg.reward.bf16), np.float32)
 
     def _relabel(self) -> float:
@@ -168,6 +175,7 @@ class OnlineTrial:
         i = self.rounds_done
         if self.oracle is None:
             self._make_oracle(c.query.budget, self.streams.seed("teacher"))
+        assert self.oracle is not None  # _make_oracle just set it
         eps = [e for e in self.buffer.episodes() if e[2] == self.spec.episode_len]
         if eps:
             mean_ret = float(np.mean([float(self.buffer.original[r:r + n].sum()) for _, r, n in eps]))
@@ -177,12 +185,10 @@ class OnlineTrial:
         n = min(self.sizes[i], int(self.oracle.remaining))
         metrics: dict[str, float] = {}
         if n > 0:
-            def sample(k: int, length: int):
-                return self.buffer.sample_pairs(k, length, self.query_rng, c.online.query_episodes)
-
-            # PEBBLE's first round samples uniformly (algorithms.md §3)
-            metrics, _ = feedback_round(c, self.learner, self.oracle, sample, n, self.query_rng,
-                                        selector="uniform" if i == 0 else None)
+            loop = PreferenceLoop.from_config(c, self.learner, self.oracle,
+                                              RecentEpisodes(self.buffer, c.online.query_episodes), self.query_rng)
+            # PEBBLE's first reward fit samples its queries uniformly (rll-research/BPref, train_PEBBLE.py)
+            metrics = loop.round(n, selector="uniform" if i == 0 else None).metrics
         metrics["online/relabel_s"] = self._relabel()
         if not self.fit_done:
             self.fit_done = True
@@ -223,10 +229,9 @@ class OnlineTrial:
             if c.online.unsup_steps == 0:
                 return None
             batch = self.buffer.sample_any(self.agent.p.batch, self.batch_gen)
-            r = knn_distance(batch["obs"], self.buffer.obs[:self.buffer.size], k=c.online.knn_k)
+            r = knn_distance(batch.obs, self.buffer.obs[:self.buffer.size], k=c.online.knn_k)
             self.ent_stats.update(r)
-            batch["reward"] = r / max(self.ent_stats.std, 1e-8)
-            return self.agent.update(batch)
+            return self.agent.update(batch._replace(reward=r / max(self.ent_stats.std, 1e-8)))
         if self.learned and self.buffer.total - self.buffer.labelled >= c.online.label_every:
             self.buffer.set_rewards(self._infer(self.buffer.pending_inputs()))
         if self.buffer.ready == 0:  # resumed without a stored buffer: wait for the first labelled block
@@ -239,8 +244,9 @@ class OnlineTrial:
         weights = self.agent.actor_numpy()
         k = len(self.workers)
         per = [c.online.eval_episodes // k + (1 if i < c.online.eval_episodes % k else 0) for i in range(k)]
-        pending = [w.evaluate(weights, n, self.step) for w, n in zip(self.workers, per) if n > 0]
-        trajs = [t for p in pending for t in p]
+        # every worker's episodes at once on Ray; results in worker order either way
+        per_worker = self.workers.foreach("evaluate", [(i, (weights, n, self.step)) for i, n in enumerate(per) if n > 0])
+        trajs = [t for episodes in per_worker for t in episodes]
         out = {"eval/original_return": float(np.mean([t.original.sum() for t in trajs])),
                "eval/style_return": float(np.mean([t.styles[self.style].sum() for t in trajs]))}
         if self.spec.suite == "metaworld":
@@ -265,11 +271,13 @@ class OnlineTrial:
         adapter = prefs = None
         if self.learner is not None:
             adapter, prefs = self.learner.get_state(), self.learner.labelled_set()
+        assert self.run_dir is not None  # run() saves only with a run directory
         ckpt.save(self.run_dir, meta, self.agent.state_dict(), adapter, prefs,
                   self.buffer.state_dict() if c.online.checkpoint_buffer else None)
 
     def _restore(self) -> None:
         c = self.cfg
+        assert self.run_dir is not None  # __init__ refuses resume without one
         state = ckpt.load(self.run_dir, to_dict(c))
         m = state["meta"]
         self.agent.load_state_dict(state["agent"])
@@ -347,7 +355,7 @@ class OnlineTrial:
     def _result(self, wall: float) -> dict[str, Any]:
         c = self.cfg
         final = {k: v for k, v in self.curve[-1].items() if k != "step"} if self.curve else {}
-        result = {
+        result: dict[str, Any] = {
             "mode": "online",
             "config": to_dict(c),
             "method": c.method_name if self.learned else f"sac/{c.online.reward}",
@@ -369,7 +377,7 @@ class OnlineTrial:
         result["psi0"] = {"path": self.psi0_dir}
         if self.learned and self.psi0_dir:
             result["psi0"]["metrics"] = self._psi0_scores
-        for role in [self.learner, self.oracle, *self.workers]:
+        for role in [self.learner, self.oracle, self.workers]:
             if role is not None:
                 self.roles.release(role)
         return result

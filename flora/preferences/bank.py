@@ -1,4 +1,4 @@
-"""Frozen segment banks: the offline tier's data (issue #2, item 6).
+"""Frozen segment banks: the offline tier's data.
 
 A :class:`SegmentBank` holds N env steps as flat per-step arrays, episodes stored contiguously
 and in step order:
@@ -20,16 +20,19 @@ import hashlib
 import json
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
-from typing import Any, NamedTuple, Protocol, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Sequence, cast
 
 import numpy as np
 
 from flora.bounds import check_segments
 from flora.errors import ConfigError, DataError
+from flora.files import atomic_write
 from flora.types import PairBatch, SegmentBatch, Trajectory
+
+if TYPE_CHECKING:
+    from flora.roles import EnvWorker as EnvWorkerRole, WorkerGroup
 
 _STEP_ARRAYS = ("obs", "next_obs", "act", "original", "success", "episode", "step")
 _DTYPES = {"obs": np.float32, "next_obs": np.float32, "act": np.float32, "original": np.float32,
@@ -144,23 +147,11 @@ class SegmentBank:
     def save(self, path: str | os.PathLike) -> Path:
         """Write one ``.npz`` atomically (temp file in the same folder, fsync, ``os.replace``)."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         names = sorted(self.styles)
         arrays = {k: getattr(self, k) for k in _STEP_ARRAYS}
         arrays |= {f"style_{i}": self.styles[n] for i, n in enumerate(names)}
         arrays |= {"style_names": np.array(names, dtype=str), "meta": np.array(json.dumps(self.meta, sort_keys=True))}
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        return atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: str | None = None, task_widths: bool = False) -> "SegmentBank":
@@ -320,7 +311,7 @@ def _ro(a: np.ndarray) -> np.ndarray:
 
 def _frozen(a: Any, dtype: type) -> np.ndarray:
     """A C-contiguous read-only array of ``dtype``; copies only when someone else could still write it."""
-    out = np.ascontiguousarray(a, dtype=dtype)
+    out: np.ndarray = np.ascontiguousarray(a, dtype=dtype)
     if not out.flags.writeable:  # already frozen by its producer (EnvWorker, a parent bank)
         return out
     if out is a or out.base is not None:
@@ -361,12 +352,6 @@ def _canonical_env(name: str) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Collection
-
-class Collector(Protocol):
-    """Anything with :meth:`flora.envs.worker.EnvWorker.collect` (a local worker or a Ray proxy)."""
-
-    def collect(self, steps: int, policy: str, seed: int) -> list[Trajectory]: ...
-
 
 def plan_episodes(steps: int, episode_len: int, seed: int = 0) -> list[tuple[int, int]]:
     """A bank's episodes: ``[(steps_j, seed_j), ...]``, whole episodes then, if ``steps`` is not a multiple of
@@ -434,15 +419,17 @@ def policy_key(env: str, policy: str, agents: str = "") -> str:
     return f"{AGENTS}@{agent_set(_canonical_env(env), agents)['set_sha256']}"
 
 
-def collect_bank(env_name: str, steps: int, policy: str, seed: int, workers: Sequence[Collector] | None = None,
+def collect_bank(env_name: str, steps: int, policy: str, seed: int,
+                 workers: WorkerGroup | Sequence[EnvWorkerRole] | None = None,
                  progress: bool = True, agents: str = "") -> SegmentBank:
-    """Collect a bank of ``steps`` env steps of behaviour policy ``policy`` (issue #2, item 6).
+    """Collect a bank of ``steps`` env steps of behaviour policy ``policy``.
 
     Args:
       env_name: task name or alias. steps: total steps (> 0). policy: ``random`` | ``noisy`` |
         ``agents`` (:class:`flora.preferences.policies.AgentMixturePolicy`).
-      seed: base seed of the chunk plan. workers: objects with ``collect(steps, policy, seed)``,
-        called in order (default: one local ``EnvWorker(env_name, seed, 0)``). progress: tqdm bar
+      seed: base seed of the chunk plan. workers: a :class:`flora.roles.WorkerGroup` (a trial's env workers,
+        local or on Ray) or a list of objects with ``collect(steps, policy, seed)`` (default: one local
+        ``EnvWorker(env_name, seed, 0)``). progress: tqdm bar
         on stderr. agents: policy ``agents`` only: a snapshot set directory, visible to every worker
         ("" = the set shipped for the task, which each worker finds in its own install).
 
@@ -457,6 +444,7 @@ def collect_bank(env_name: str, steps: int, policy: str, seed: int, workers: Seq
 
     from flora.envs.worker import EnvWorker
     from flora.preferences.policies import AGENTS, policy_kinds
+    from flora.roles import LocalWorkers
 
     env = _canonical_env(env_name)
     if steps <= 0:
@@ -472,31 +460,24 @@ def collect_bank(env_name: str, steps: int, policy: str, seed: int, workers: Seq
         if agents:  # absolute: a Ray worker's working directory need not be the driver's
             wire = f"{AGENTS}:{Path(agents).resolve()}"
     own = workers is None
-    pool: Sequence[Collector] = [EnvWorker(env, seed, 0)] if own else list(workers)
-    if not pool:
+    group: WorkerGroup = LocalWorkers([EnvWorker(env, seed, 0)]) if workers is None else \
+        cast("WorkerGroup", workers) if hasattr(workers, "foreach") else LocalWorkers(list(workers))
+    if not len(group):
         raise ConfigError("workers", "need at least one env worker")
+    for w in getattr(group, "workers", ()):
+        if isinstance(w, EnvWorker) and w.task.name != env:
+            raise ConfigError("workers", f"worker runs {w.task.name!r}, bank is for {env!r}")
     from flora.envs import registry
 
     plan = plan_episodes(steps, registry.spec(env).episode_len, seed)
-    results: list[Sequence[Trajectory]] = []
     try:
         with tqdm(total=steps, desc=f"collect {env}", unit="step", file=sys.stderr, disable=not progress) as bar:
-            remote = []
-            for j, (n, s) in enumerate(plan):
-                worker = pool[j % len(pool)]
-                if isinstance(worker, EnvWorker):  # local: runs now, the bar advances per episode
-                    if worker.task.name != env:
-                        raise ConfigError("workers", f"worker runs {worker.task.name!r}, bank is for {env!r}")
-                    results.append(worker.collect(n, wire, s, progress=bar.update))
-                else:  # a proxy may return a lazy result: submit every episode first so they run in parallel
-                    results.append(worker.collect(n, wire, s))
-                    remote.append((len(results) - 1, n))
-            for i, n in remote:  # then resolve them in episode order (len() forces a lazy result)
-                len(results[i])
-                bar.update(n)
+            # one call per episode, episode j on worker j % n; remote workers run them all at once
+            results = group.foreach("collect", [(j % len(group), (n, wire, s)) for j, (n, s) in enumerate(plan)],
+                                    on_result=lambda k, _: bar.update(plan[k][0]))
     finally:
         if own:
-            pool[0].close()
+            group.release()
     meta = provenance(env, steps, policy, seed, **extra)
     return assemble_bank(results, meta)
 

@@ -1,18 +1,18 @@
 """Preference oracles: who answers "which of these two segments is better?".
 
 :class:`PreferenceOracle` is the one interface the query loop talks to. :class:`ScriptedTeacher` implements
-it with B-Pref's scripted teacher (algorithms.md §2.1) on a per-step target reward
-``original + style_weight * style`` (FLoRA combines them 1:1, algorithms.md §2.2). A human oracle (a web form, a
-labelling queue) implements the same Protocol later, so nothing downstream may depend on the teacher being
-scripted: it only ever sees :class:`~flora.types.PreferenceLabels` and the budget counters.
+it with B-Pref's scripted teacher (docs/reference-notes.md, 'Scripted teacher') on a per-step target reward
+``original + style_weight * style`` (FLoRA combines them 1:1; docs/reference-notes.md, 'Target reward'). A
+human oracle (a web form, a labelling queue) implements the same Protocol later, so nothing downstream may
+depend on the teacher being scripted: it only ever sees :class:`~flora.types.PreferenceLabels` and the budget counters.
 
 Label convention (flora/types.py): y = P(second preferred); 1 = second, 0 = first, 0.5 = equal.
 
-Departures from the reference, on purpose (algorithms.md §9):
+Departures from the reference, on purpose (docs/reference-notes.md, 'Known weaknesses of the references'):
   * Thresholds are ``margin * eps`` on every call of :meth:`ScriptedTeacher.set_thresholds`; the reference
-    multiplies by eps twice after its first round (§2.1, bug 6).
-  * Randomness comes from the injected ``np.random.Generator`` only, never from global numpy/torch state (bug 16).
-  * Myopic weights are one vectorised dot product, not the reference's O(L^2) python loop (bug 14).
+    multiplies by eps twice after its first round.
+  * Randomness comes from the injected ``np.random.Generator`` only, never from global numpy/torch state.
+  * Myopic weights are one vectorised dot product, not the reference's O(L^2) python loop.
   * Skipped pairs are reported (``skipped`` mask) rather than dropped, so the caller keeps the pair/label alignment;
     they still cost budget, as every asked pair does in the reference (``total_feedback += mb_size``).
 """
@@ -54,7 +54,7 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 class ScriptedTeacher:
-    """B-Pref's scripted teacher on the target reward ``original + style_weight * style`` (algorithms.md §2.1).
+    """B-Pref's scripted teacher on the target reward ``original + style_weight * style``.
 
     Args:
       cfg: the teacher's noise model (β, γ, ε_mistake, ε_skip, ε_equal); validated here.
@@ -99,7 +99,7 @@ class ScriptedTeacher:
 
     # -- thresholds ---------------------------------------------------------------------------------------------
     def set_thresholds(self, mean_original_episode_return: float, segment_len: int, episode_len: int) -> None:
-        """Set the skip/equal thresholds from the current mean episode return (algorithms.md §2.1).
+        """Set the skip/equal thresholds from the current mean episode return (as B-Pref's training loop).
 
         margin = mean_return * segment_len / episode_len (the expected return of one segment), then
         thres_skip = margin * eps_skip and thres_equal = margin * eps_equal. Computed the same way on every call: the
@@ -149,7 +149,7 @@ class ScriptedTeacher:
             raise RuntimeError("ScriptedTeacher with eps_skip or eps_equal > 0 needs set_thresholds() before label()")
 
         r1, r2 = self.target_returns(pairs)
-        s1, s2 = r1.sum(axis=1), r2.sum(axis=1)  # undiscounted: skip and equal use these (§2.1 steps 1-2)
+        s1, s2 = r1.sum(axis=1), r2.sum(axis=1)  # undiscounted: skip and equal use these (B-Pref's get_label)
 
         # 1. Skip: both segments are bad. Only active when ε_skip > 0 (the reference gates on thres_skip > 0).
         skipped = np.maximum(s1, s2) <= self.thres_skip if cfg.eps_skip > 0 else np.zeros(b, dtype=bool)

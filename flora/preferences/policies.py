@@ -1,4 +1,4 @@
-"""Behaviour policies that fill a segment bank (issue #2, item 5).
+"""Behaviour policies that fill a segment bank.
 
 The offline tier needs segments of *mixed* quality, so that preference pairs differ in original
 return and in style. Without a trained agent, :class:`NoisyPolicy` spans behaviour by drawing one
@@ -18,7 +18,7 @@ along one training run on the original reward (:mod:`flora.agents.snapshots`: un
 each acting deterministically plus Gaussian action noise of a per-episode scale, or, for a fixed share
 of episodes, from :class:`NoisyPolicy`, which keeps the postures and motions no agent makes.
 
-Every policy draws only from the ``numpy.random.Generator`` it was given (style rule 7).
+Every policy draws only from the ``numpy.random.Generator`` it was given, so banks are reproducible.
 Register more kinds with :func:`register_policy`; the bank code needs no change.
 """
 

@@ -1,4 +1,4 @@
-"""Query selectors: which of B candidate pairs go to the oracle (algorithms.md §3).
+"""Query selectors: which of B candidate pairs go to the oracle (docs/reference-notes.md, 'Query selection').
 
 Pure numpy. A selector sees only the reward ensemble's per-member preference probabilities, never the pairs, so it
 works the same for any reward model and any oracle.
@@ -63,7 +63,7 @@ def entropy(member_probs: np.ndarray | None, n: int, rng: np.random.Generator) -
     """Top-n by the mean across members of the binary entropy of P (feed_type 2).
 
     The mean of the members' entropies, not the entropy of the mean probability: a pair on which the members
-    confidently disagree (P = 0 and 1) scores 0 here, as in the reference (algorithms.md §3).
+    confidently disagree (P = 0 and 1) scores 0 here, as in the reference.
     """
     p = _check_probs(member_probs, "entropy")
     return _top_n(binary_entropy(p).mean(axis=0), n)
@@ -73,7 +73,7 @@ SELECTORS: dict[str, Selector] = {}
 
 
 def register(name: str, fn: Selector) -> None:
-    """Add a selector under ``name``; a name may be registered once (style rule 6)."""
+    """Add a selector under ``name``; a name may be registered once, so no selector is silently replaced."""
     if name in SELECTORS:
         raise ValueError(f"selector {name!r} is already registered")
     SELECTORS[name] = fn
@@ -111,7 +111,7 @@ def select(kind: str, member_probs: np.ndarray | None, n: int, rng: np.random.Ge
 
 
 def candidates_for(n: int, large_batch: int, kind: str | None = None) -> int:
-    """How many candidate pairs to draw in order to ask n: n * large_batch, or n for ``uniform`` (§3)."""
+    """How many candidate pairs to draw in order to ask n: n * large_batch, or n for ``uniform`` (as B-Pref)."""
     if n < 0 or large_batch < 1:
         raise ValueError(f"need n >= 0 and large_batch >= 1, got {n} and {large_batch}")
     return n if kind == "uniform" else n * large_batch

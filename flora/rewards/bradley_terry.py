@@ -1,4 +1,4 @@
-"""Bradley-Terry preference model on segment returns (algorithms.md §1).
+"""Bradley-Terry preference model on segment returns (docs/reference-notes.md, 'Reward model').
 
 R̂_m(σ) = Σ_t r̂_m(s_t, a_t); logits are ``[R̂(first), R̂(second)]`` (no temperature), so
 P_m(second ≻ first) = softmax(logits)[1]. Labels follow flora.types: y = P(second preferred), 0.5 = equal.
@@ -10,11 +10,15 @@ call (SURF crops), and a mask (B, L) or (M, B, L) selects the valid steps of var
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
-from torch import nn
+
+if TYPE_CHECKING:
+    from flora.rewards.nets import RewardEnsemble
 
 
-def pair_logits(ensemble: nn.Module, first_inputs: torch.Tensor, second_inputs: torch.Tensor,
+def pair_logits(ensemble: RewardEnsemble, first_inputs: torch.Tensor, second_inputs: torch.Tensor,
                 mask: torch.Tensor | None = None) -> torch.Tensor:
     """Segment-return logits (M, B, 2) of B pairs.
 
@@ -52,7 +56,7 @@ def bt_loss(logits: torch.Tensor, target: torch.Tensor, margin: float = 0.0,
       target: (B,) or (M, B) P(second preferred) in [0, 1] (0.5 = equal: target (0.5, 0.5), as the reference's
         soft loss). With ``margin`` = 0 and hard labels this equals ``nn.CrossEntropyLoss`` on the label index.
       weight: optional (B,) or (M, B) per-pair weights (SURF's confidence mask); the mean is still over all B
-        pairs, masked ones included (algorithms.md §6.1).
+        pairs, masked ones included, as alinlab/SURF (docs/reference-notes.md, 'SURF').
     """
     logp = torch.log_softmax(logits, dim=-1)
     p2 = soft_targets(target.to(logp.dtype), margin).expand(logp.shape[:-1])

@@ -3,19 +3,18 @@
 A flora checkpoint is a directory::
 
     DIR/ensemble.safetensors   members.{m}.{j}.weight|bias, float32 (the un-adapted ensemble's state-dict keys)
-    DIR/d_orig.npz             optional: the original-reward preferences co-training needs (algorithms.md §9.15)
+    DIR/d_orig.npz             optional: the original-reward preferences co-training needs (the reference keeps none)
     DIR/manifest.json          format, env, dims, architecture, provenance, sha256 of the files above
 
 Writes are atomic (temp file + ``os.replace``) and the manifest is written last, so a directory with a
-manifest is complete. Loading is strict (algorithms.md §9.5: the reference's ``strict=False`` hid mismatches):
-every missing or unexpected key and every shape mismatch is a :class:`~flora.errors.DataError`.
+manifest is complete. Loading is strict (the reference's ``strict=False`` hid mismatches; docs/reference-notes.md,
+'Pretrained checkpoints'): every missing or unexpected key and every shape mismatch is a
+:class:`~flora.errors.DataError`.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -25,6 +24,7 @@ import torch
 from flora.bounds import INPUT_BOUND, check_array, check_segments
 from flora.cache import file_sha256
 from flora.errors import DataError
+from flora.files import atomic_write
 from flora.rewards.identity import BUNDLED_PSI0, bundled_dir, resolve_psi0  # noqa: F401  (loaders' API)
 from flora.rewards.nets import RewardEnsemble
 from flora.types import PairBatch, Preferences, SegmentBatch
@@ -39,21 +39,6 @@ _SEGMENT_FIELDS = ("obs", "act", "original", "style", "episode", "start")
 # ---------------------------------------------------------------------------------------------- helpers
 
 _sha256 = file_sha256
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(file_object)`` on a temp file next to ``path``, fsync, then rename over ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def _json_default(obj: Any) -> Any:
@@ -106,7 +91,7 @@ def save_ensemble(directory: str | Path, ensemble: RewardEnsemble, *, env: str, 
         if not torch.isfinite(v).all():
             raise DataError(f"{directory}: ψ0 weight {k} is not finite (training diverged); nothing was saved")
     blob = st_save(state, metadata={"format": FORMAT, "env": env})
-    _atomic_write(directory / TENSORS, lambda f: f.write(blob))
+    atomic_write(directory / TENSORS, lambda f: f.write(blob))
     manifest: dict[str, Any] = {"format": FORMAT, "format_version": FORMAT_VERSION, "env": env,
                                 "obs_dim": int(obs_dim), "act_dim": int(act_dim), **ensemble.describe(),
                                 "provenance": dict(provenance or {}), "sha256": {TENSORS: _sha256(directory / TENSORS)}}
@@ -114,7 +99,7 @@ def save_ensemble(directory: str | Path, ensemble: RewardEnsemble, *, env: str, 
         save_preferences(directory / D_ORIG, d_orig)
         manifest["sha256"][D_ORIG] = _sha256(directory / D_ORIG)
     text = json.dumps(manifest, indent=2, sort_keys=True, default=_json_default).encode()
-    _atomic_write(directory / MANIFEST, lambda f: f.write(text))  # last: its presence marks a complete checkpoint
+    atomic_write(directory / MANIFEST, lambda f: f.write(text))  # last: its presence marks a complete checkpoint
     return directory
 
 
@@ -191,7 +176,7 @@ def _check_claimed_shapes(manifest: Mapping[str, Any], state: Mapping[str, Any],
     allocate that model first and only then fail load_state_strict."""
     from flora.rewards.nets import build_member
 
-    arch = {k: manifest.get(k) for k in ("in_dim", "members", "hidden", "layers")}
+    arch: dict[str, Any] = {k: manifest.get(k) for k in ("in_dim", "members", "hidden", "layers")}
     if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in arch.values()):
         raise DataError(f"{path}: the manifest's architecture {arch} is not four positive integers")
     if len(state) != 2 * arch["members"] * (arch["layers"] + 1):  # a weight and a bias per Linear
@@ -232,7 +217,7 @@ def save_preferences(path: str | Path, prefs: Preferences) -> Path:
     arrays = {f"{half}_{f}": getattr(getattr(prefs.pairs, half), f)
               for half in ("first", "second") for f in _SEGMENT_FIELDS}
     arrays["label"] = prefs.label
-    _atomic_write(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, **arrays))
     return path
 
 
@@ -278,7 +263,8 @@ def _reference_files(directory: Path) -> list[Path]:
 
 def import_reference(directory: str | Path, env: str = "walker-walk", obs_dim: int = 24,
                      act_dim: int = 6) -> RewardEnsemble:
-    """Load the paper authors' plain state dicts ``*_reward_model_{i}.pt`` (algorithms.md §1) strictly.
+    """Load the paper authors' plain state dicts ``*_reward_model_{i}.pt`` strictly (their format:
+    docs/reference-notes.md, 'Pretrained checkpoints').
 
     The architecture is rebuilt from the shapes of member 0 (layers = #Linears − 1, hidden = rows of 0.weight),
     checked against ``obs_dim + act_dim``; every member must then load with exactly the same keys and shapes.
@@ -359,5 +345,5 @@ def cli_score(psi0_dir: str | Path, input_npy: str | Path, out_npy: str | Path) 
         raise DataError(f"{input_npy}: rows are {rows.dtype}, not numbers")
     check_array(str(input_npy), "rows", rows.astype(np.float64, copy=False), INPUT_BOUND)  # NaN in, NaN out
     scores = ens.predict(rows.astype(np.float32, copy=False))
-    _atomic_write(Path(out_npy), lambda f: np.save(f, scores))
+    atomic_write(Path(out_npy), lambda f: np.save(f, scores))
     return 0

@@ -1,4 +1,4 @@
-"""Ground-truth evaluation of a learned reward: held-out preference accuracy and EPIC (algorithms.md §7).
+"""Ground-truth evaluation of a learned reward: held-out preference accuracy and EPIC (docs/metrics.md).
 
 Written against plain callables so it does not depend on the reward-model code:
 
@@ -40,7 +40,7 @@ def _call(reward_fn: RewardFn, inputs: np.ndarray) -> np.ndarray:
 
 
 def segment_returns(reward_fn: RewardFn, segments: SegmentBatch) -> np.ndarray:
-    """Predicted return R̂(σ) = Σ_t r̂(s_t, a_t) of each segment (algorithms.md §1).
+    """Predicted return R̂(σ) = Σ_t r̂(s_t, a_t) of each segment, as the reference's Bradley-Terry model.
 
     Args:
       reward_fn: per-step reward, see the module docstring.
@@ -64,8 +64,8 @@ def preference_accuracy(pred_first: np.ndarray, pred_second: np.ndarray,
 
     Returns:
       Accuracy over pairs with unequal true returns (pairs with exactly equal true returns have no right answer and
-      are ignored). A predicted tie counts as "first preferred", the teacher's tie rule (algorithms.md §2.1).
-      NaN when every pair is a true tie.
+      are ignored). A predicted tie counts as "first preferred", the teacher's tie rule (docs/reference-notes.md,
+      'Scripted teacher'). NaN when every pair is a true tie.
     """
     pf, ps, tf, ts = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (pred_first, pred_second, true_first, true_second))
     if not pf.shape == ps.shape == tf.shape == ts.shape:
@@ -83,7 +83,7 @@ def _is_constant(x: np.ndarray) -> bool:
 
 
 def epic_distance(pred: np.ndarray, truth: np.ndarray) -> float:
-    """Pearson distance D_ρ = sqrt((1 - ρ) / 2) between two canonicalised rewards (algorithms.md §7).
+    """Pearson distance D_ρ = sqrt((1 - ρ) / 2) between two canonicalised rewards (Gleave et al., EPIC).
 
     Args:
       pred, truth: (N,) rewards on the same N transitions, each already canonicalised (constants do not matter).
@@ -116,7 +116,7 @@ def _mean_over_actions(reward_fn: RewardFn, obs: np.ndarray, actions: np.ndarray
 
 def canonicalize_learned(reward_fn: RewardFn, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray,
                          action_samples: int, discount: float, rng: np.random.Generator) -> np.ndarray:
-    """EPIC canonicalisation of a learned r̂(s, a) on N transitions (algorithms.md §7).
+    """EPIC canonicalisation of a learned r̂(s, a) on N transitions (Gleave et al., EPIC).
 
     C(r̂)(s, a, s') = r̂(s, a) - E_A r̂(s, A) + γ E_A r̂(s', A), with A ~ Uniform[-1, 1]^{D_a}, estimated with
     ``action_samples`` draws per state (one batched call per expectation). The global constant -γ E[r̂(S, A)] of
@@ -207,10 +207,10 @@ def evaluate_reward(reward_fn: RewardFn, heldout_pairs: PairBatch,
 
     Ground truth is treated as a function of the state after the step, R(s'): the dm_control rewards and the style
     rewards are computed from the physics after the step. With EPIC's independent S' ~ D_S, such a reward
-    canonicalises to R(s') - const, i.e. centring only, which Pearson already does (algorithms.md §7), so the true
-    rewards are used as they are. This is an approximation in two ways: the physics state is richer than the
-    observation (the walker move term reads ``subtree_linvel``), and Meta-World rewards also read the object state in
-    s' (and for some tasks the gripper action); we ignore any (s, a) dependence those terms have.
+    canonicalises to R(s') - const, i.e. centring only, which Pearson already does (docs/reference-notes.md,
+    'Evaluation in the references'), so the true rewards are used as they are. This is an approximation in
+    two ways: the physics state is richer than the observation (the walker move term reads ``subtree_linvel``),
+    and Meta-World rewards also read the object state in s' (and for some tasks the gripper action); we ignore any (s, a) dependence those terms have.
     """
     obs, act, next_obs, original, style = transitions
     original = np.asarray(original, dtype=np.float64)

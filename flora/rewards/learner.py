@@ -1,13 +1,14 @@
-"""``RewardLearner``: the one role that owns reward tensors (style rules 3, 8).
+"""``RewardLearner``: the one role that owns reward tensors.
 
 It composes a ψ0 ensemble, an :class:`~flora.rewards.adapters.Adapter` (what trains) and a
 :class:`~flora.rewards.schemes.TrainingScheme` (how labels are used), and keeps the labelled buffer, the
-unlabelled pool (SURF), ONE Adam over the adapter's parameters (it persists across rounds, as in the reference,
-algorithms.md §1) and its own seeded generators. Everything in and out is numpy; tensors never leave.
+unlabelled pool (SURF), ONE Adam over the adapter's parameters (it persists across rounds, as in the reference:
+docs/reference-notes.md, 'Reward model') and its own seeded generators. Everything in and out is numpy; tensors
+never leave.
 
-Merge state is explicit: :meth:`reward` / :meth:`member_probs` merge the adapter (fast inference, algorithms.md
-§9.18) and leave it merged while no training happens; :meth:`update`, :meth:`set_state` and :meth:`set_scale`
-unmerge first. LoRA's unmerge restores the ψ0 weight bitwise, so this never drifts ψ0.
+Merge state is explicit: :meth:`reward` / :meth:`member_probs` merge the adapter (fast inference) and
+leave it merged while no training happens; :meth:`update`, :meth:`set_state` and :meth:`set_scale` unmerge
+first. LoRA's unmerge restores the ψ0 weight bitwise, so this never drifts ψ0.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ class RewardLearner:
     Args:
       ensemble: ψ0; the adapter is attached to it *in place* (see :func:`build_learner` for a copying factory).
       adapter: an unattached adapter. scheme: a training scheme. cfg: optimiser and schedule.
-      seed: seeds the learner's ``numpy.random.Generator`` (permutations, SURF crops) and ``torch_generator``.
+      seed: seeds the learner's ``numpy.random.Generator`` (permutations, SURF crops).
       threads: ``torch.set_num_threads(threads)`` (process-wide): a fixed count makes runs bitwise
         reproducible across processes (inline vs Ray executors).
       bf16: train under bfloat16 autocast (see bench/reward.py (c) for the speed/accuracy trade).
@@ -52,7 +53,6 @@ class RewardLearner:
         self._params = adapter.trainable_parameters()
         self.optimizer = torch.optim.Adam(self._params, lr=cfg.lr)
         self.rng = make_rng(int(seed), "learner", "train")  # a key of its own: never the adapter's init stream
-        self.torch_generator = torch.Generator().manual_seed(int(seed))  # for schemes needing torch draws; none now
         self.labelled: Preferences | None = None
         self.unlabelled: PairBatch | None = None
         self.rounds = 0
@@ -76,7 +76,8 @@ class RewardLearner:
         """Append ``new`` labels (and ``unlabelled`` pairs to the pool), then run one round of the scheme.
 
         Returns the scheme's metrics plus ``reward/labels`` (buffer size) and ``reward/new_labels``. With an
-        empty buffer (e.g. every query skipped) no step is taken and ``reward/steps`` is 0 (algorithms.md §9.7).
+        empty buffer (e.g. every query skipped) no step is taken and ``reward/steps`` is 0 (where the reference
+        crashes).
         """
         self._unmerge()
         if new is not None and len(new):

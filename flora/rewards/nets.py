@@ -1,11 +1,11 @@
-"""The reward ensemble ψ: M independent per-step reward MLPs (algorithms.md §1).
+"""The reward ensemble ψ: M independent per-step reward MLPs (docs/reference-notes.md, 'Reward model').
 
 Each member is the reference ``nn.Sequential``
 ``Linear(D,H), LeakyReLU, Linear(H,H), LeakyReLU, Linear(H,H), LeakyReLU, Linear(H,1), Tanh``
 (for ``layers=3``), so Sequential indices 0/2/4/6 are the Linears, 1/3/5 the LeakyReLU(0.01) and 7 the Tanh,
 and the paper authors' state dicts (keys ``0.weight … 6.bias``) load with ``strict=True``.
 
-Adapters replace a member's Linear slots with *wrappers* (composition, style rule 4). A wrapper exposes
+Adapters replace a member's Linear slots with *wrappers* (composition, as peft's LoraLayer). A wrapper exposes
 ``base_layer: nn.Linear`` (the frozen ψ0 layer), ``merged: bool`` and ``as_linear() -> nn.Linear | None``
 (an equivalent plain Linear when one exists, e.g. after ``merge()``). This module only relies on that
 duck-typed contract, so it never imports an adapter.
@@ -15,11 +15,13 @@ Shapes: D = input size (obs ‖ action), M = members, N = rows.
 
 from __future__ import annotations
 
+from typing import Protocol, cast
+
 import numpy as np
 import torch
 from torch import nn
 
-LEAKY_SLOPE = 0.01  # nn.LeakyReLU() default; the reference never changes it (algorithms.md §1)
+LEAKY_SLOPE = 0.01  # nn.LeakyReLU() default; the reference never changes it
 
 
 def build_member(in_dim: int, hidden: int = 256, layers: int = 3) -> nn.Sequential:
@@ -43,6 +45,12 @@ def unwrap_linear(module: nn.Module) -> nn.Linear:
     raise TypeError(f"{type(module).__name__} is neither nn.Linear nor a wrapper with a base_layer")
 
 
+class _LinearWrapper(Protocol):
+    """The duck-typed adapter-wrapper contract above, as far as :meth:`RewardEnsemble._fast_plan` uses it."""
+
+    def as_linear(self) -> nn.Linear | None: ...
+
+
 def _is_linear_slot(module: nn.Module) -> bool:
     return isinstance(module, nn.Linear) or isinstance(getattr(module, "base_layer", None), nn.Linear)
 
@@ -54,7 +62,7 @@ class RewardEnsemble(nn.Module):
       in_dim: D = obs_dim + act_dim (obs first, then action: the reference layout).
       members: M (reference: 3). hidden: width H (256). layers: hidden Linear layers (3).
       seed: seeds PyTorch's default ``nn.Linear`` init. The global torch RNG is forked for the duration of
-        construction, so building an ensemble leaves the caller's RNG state untouched (style rule 7).
+        construction, so building an ensemble leaves the caller's RNG state untouched (no hidden global randomness).
 
     Attributes:
       members: ``nn.ModuleList`` of ``nn.Sequential``; state-dict keys are ``members.{m}.{j}.weight``, where
@@ -68,7 +76,7 @@ class RewardEnsemble(nn.Module):
         self.in_dim, self.num_members, self.hidden, self.layers = int(in_dim), int(members), int(hidden), int(layers)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
-            self.members = nn.ModuleList(build_member(in_dim, hidden, layers) for _ in range(members))
+            self.members: nn.ModuleList = nn.ModuleList(build_member(in_dim, hidden, layers) for _ in range(members))
 
     # ------------------------------------------------------------------ forward passes (tensors)
 
@@ -79,7 +87,8 @@ class RewardEnsemble(nn.Module):
     def forward_members(self, x: torch.Tensor) -> torch.Tensor:
         """Per-member rewards of per-member inputs: x (M, *, D) -> (M, *); member m sees x[m] only.
 
-        Members get their own permutations of the labelled data (algorithms.md §1), so training batches differ.
+        Members get their own permutations of the labelled data (as in B-Pref's ``train_reward``), so training
+        batches differ.
         """
         if x.shape[0] != self.num_members:
             raise ValueError(f"forward_members expects {self.num_members} leading rows, got shape {tuple(x.shape)}")
@@ -94,11 +103,11 @@ class RewardEnsemble(nn.Module):
     def predict(self, inputs: np.ndarray, chunk: int = 8192, bf16: bool = False) -> np.ndarray:
         """Ensemble-mean reward of many rows: inputs (N, D) -> (N,) float32, under ``torch.inference_mode``.
 
-        Replaces the reference's relabel loop (200-row chunks, one call per member, autograd on; algorithms.md
-        §9.13). The default chunk is 8192 rather than larger: measured on this 2-core machine, 64k-row chunks
-        are 1.3-2x slower (their ~64 MB of activations leave the cache). With ``bf16`` the matmuls run in bfloat16
-        (AMX on this CPU) and the mean accumulates in float32; on the reference walker ψ0 that costs
-        max |Δr| ~ 2e-3, mean ~ 2e-4, and flips ~0.2% of 50-step pair preferences (bench/reward.py (a)).
+        Replaces the reference's relabel loop (200-row chunks, one call per member, autograd on;
+        docs/reference-notes.md, 'Reward model'). The default chunk is 8192 rather than larger: measured on this
+        2-core machine, 64k-row chunks are 1.3-2x slower (their ~64 MB of activations leave the cache). With
+        ``bf16`` the matmuls run in bfloat16 (AMX on this CPU) and the mean accumulates in float32; on the
+        reference walker ψ0 that costs max |Δr| ~ 2e-3, mean ~ 2e-4, and flips ~0.2% of 50-step pair preferences (bench/reward.py (a)).
 
         When every Linear slot of a member has a plain equivalent (ψ0, full fine-tune, or merged LoRA) the member
         runs as ``F.linear`` + in-place activations (no module dispatch); otherwise (unmerged LoRA) its module
@@ -111,7 +120,7 @@ class RewardEnsemble(nn.Module):
         chunk = max(1, int(chunk))
         dtype = torch.bfloat16 if bf16 else torch.float32
         with torch.inference_mode():
-            plans = [self._fast_plan(m, dtype) for m in self.members]
+            plans = [self._fast_plan(cast(nn.Sequential, m), dtype) for m in self.members]
             for s in range(0, x.shape[0], chunk):
                 part = x[s:s + chunk]
                 # Banks hand out read-only arrays; torch warns on those even though inference never writes.
@@ -132,7 +141,7 @@ class RewardEnsemble(nn.Module):
         plan: list[tuple] = []
         for mod in member:
             if _is_linear_slot(mod):
-                lin = mod if isinstance(mod, nn.Linear) else mod.as_linear()
+                lin = mod if isinstance(mod, nn.Linear) else cast(_LinearWrapper, mod).as_linear()
                 if lin is None:
                     return None
                 plan.append(("lin", lin.weight.detach().to(dtype), lin.bias.detach().to(dtype)))
@@ -149,7 +158,7 @@ class RewardEnsemble(nn.Module):
     def linear_slots(self) -> dict[str, nn.Module]:
         """``members.{m}.{j}`` -> the module in that Linear slot (plain Linear or adapter wrapper), in order."""
         return {f"members.{i}.{j}": mod for i, member in enumerate(self.members)
-                for j, mod in enumerate(member) if _is_linear_slot(mod)}
+                for j, mod in enumerate(cast(nn.Sequential, member)) if _is_linear_slot(mod)}
 
     def psi0_state_dict(self) -> dict[str, torch.Tensor]:
         """The base weights under their un-adapted keys (``members.{m}.{j}.weight|bias``), detached clones.
@@ -171,7 +180,7 @@ class RewardEnsemble(nn.Module):
         out: dict[str, nn.Parameter] = {}
         for key, mod in self.linear_slots().items():
             lin = unwrap_linear(mod)
-            out[f"{key}.weight"], out[f"{key}.bias"] = lin.weight, lin.bias
+            out[f"{key}.weight"], out[f"{key}.bias"] = cast(nn.Parameter, lin.weight), cast(nn.Parameter, lin.bias)
         return out
 
     def describe(self) -> dict[str, object]:

@@ -1,7 +1,7 @@
-"""Fixtures of the Ray integration tests (issue #4, item 6; style.md §10 rule 10).
+"""Fixtures of the Ray integration tests (fast, tiny, seeded).
 
 * ``ray_local`` - ONE local Ray for the whole session (``num_cpus=2``, no dashboard), shut down at
-  the end. ``ray.init`` costs 3-5 s (orchestration.md §3.1), so tests never start their own; if
+  the end. ``ray.init`` costs 3-5 s (docs/reference-notes.md, 'Ray'), so tests never start their own; if
   Ray is already initialised in this process it is reused and left running. Unit tests of
   ``flora/`` never request it, so they never start Ray.
 * ``flora_cache`` - ``FLORA_CACHE`` pointed at one temporary directory for the session: trials

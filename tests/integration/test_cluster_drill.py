@@ -1,4 +1,4 @@
-"""From laptop to cluster (issue #8): docker-compose.yml, and the same topology drilled on loopback.
+"""From laptop to cluster: docker-compose.yml, and the same topology drilled on loopback.
 
 * ``docker-compose.yml`` is parsed with PyYAML and checked service by service (always), and
   validated by ``docker compose config`` when a compose client is installed (skipped, with the
@@ -11,7 +11,7 @@
   defaulted, never on a command line.
 * The cluster drill (``ray``, ``slow``): a Ray head and a second Ray node started with ``ray start``,
   an ``mlflow server`` on a fresh Postgres database with artifact serving, the Optuna study on another
-  fresh Postgres database (orchestration.drill.LoopbackStack, all on 127.0.0.1). The smoke sweep of
+  fresh Postgres database (tests/integration/drill.py LoopbackStack, all on 127.0.0.1). The smoke sweep of
   ``sweeps/quickstart.yaml`` goes in with ``ray job submit``; the drill stops the job mid-trial
   (``ray job stop``) and resubmits it (= resume), then kills the node running a trial (a machine
   loss: SIGKILL to all of its processes) and adds a replacement node, as an autoscaler would. Then
@@ -671,14 +671,18 @@ def test_compose_postgres_roles_work_with_passwordless_urls(private_postgres):
 def test_dockerfile_is_one_flora_image():
     text = DOCKERFILE.read_text()
     assert "FROM python:3.11" in text
-    assert re.search(r"pip install \.", text), "the image installs flora from pyproject.toml"
-    # pyproject.toml pins what the services need, and the build checks that the image has it.
-    deps = " ".join(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"])
+    assert re.search(r"pip install \"\.\[all\]\"", text), "the image installs flora and every extra from pyproject.toml"
+    # pyproject.toml pins what the services need (the ray and sweeps extras), and the build checks that the image
+    # has it.
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    extras = project["optional-dependencies"]
+    deps = " ".join(project["dependencies"] + extras["ray"] + extras["sweeps"])
+    assert "flora-rl[ray,sweeps]" in extras["all"]
     assert "ray[default]==2.61" in deps and "psycopg2-binary" in deps and "mlflow" in deps
     for module in ("ray", "psycopg2", "mlflow", "optuna_dashboard"):
         assert re.search(rf"python -c \"import [^\"]*\b{module}\b", text), module
     assert "optuna-dashboard" in text
-    for path in ("flora", "orchestration", "sweeps", "dashboards"):
+    for path in ("flora", "orchestration", "sweeps", "dashboards", "flora_cli"):
         assert f"COPY {path} ./{path}" in text, path
 
 
@@ -727,7 +731,7 @@ def test_cluster_drill(tmp_path):
     from mlflow import MlflowClient
     from optuna.trial import TrialState
 
-    from orchestration.drill import LoopbackStack, wait_for
+    from drill import LoopbackStack, wait_for
     from sweeps.spec import load_spec, smoke
 
     sweep = smoke(load_spec(SPEC))

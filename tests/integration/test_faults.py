@@ -1,4 +1,4 @@
-"""Faults on Ray never hang a trial (issue #4, items 5 and 6).
+"""Faults on Ray never hang a trial.
 
 A killed env worker restarts and its ``collect`` calls are replayed (same bank as an undisturbed run);
 a killed learner or coordinator, a role that cannot start in time and a trial that cannot be placed

@@ -1,4 +1,4 @@
-"""The online trial on Ray (issue #6, item 6): the same config and seed give the same run under both
+"""The online trial on Ray: the same config and seed give the same run under both
 executors, with the reward learner, oracle and evaluation worker as real actors."""
 
 from __future__ import annotations

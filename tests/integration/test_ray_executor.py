@@ -1,4 +1,4 @@
-"""RayExecutor against the Executor contract (issue #4, items 3, 4 and 6).
+"""RayExecutor against the Executor contract.
 
 Same trial and seed on both executors gives bitwise-identical results; errors come back as the
 trial's own message; pruning stops a trial; no placement group outlives its trial.
@@ -6,12 +6,20 @@ trial's own message; pruning stops a trial; no placement group outlives its tria
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 pytestmark = pytest.mark.ray
+
+
+def same(a: Any, b: Any) -> bool:
+    """Bitwise-equal metric dicts, NaN included (``retention`` is NaN where ψ0 is at chance, and NaN != NaN):
+    ``repr`` of a float round-trips exactly, so equal JSON is equal bits."""
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
 
 
 class _ListSink:
@@ -51,13 +59,13 @@ def test_inline_and_ray_give_bitwise_identical_results(ray_local, flora_cache, t
     ray_result = out.result
     # Same bank content: the ψ0 cache key hashes the bank's contents, so equal names mean equal banks.
     assert Path(ray_result["psi0"]["path"]).name == Path(inline["psi0"]["path"]).name
-    assert ray_result["psi0"]["metrics"] == inline["psi0"]["metrics"]  # exact float equality
-    assert ray_result["metrics"] == inline["metrics"]
+    assert same(ray_result["psi0"]["metrics"], inline["psi0"]["metrics"])  # exact float equality
+    assert same(ray_result["metrics"], inline["metrics"])
     assert ray_result["rounds"] == inline["rounds"]
     for key in ("labels_used", "trainable_params", "alpha_dial", "method", "config"):
         assert ray_result[key] == inline[key], key
     # Progress arrives in order, all of it before the outcome, and equals what the inline sink saw.
-    assert [(s, m) for _, s, m in reports] == sink.items
+    assert same([(s, m) for _, s, m in reports], sink.items)
     assert {k for k, _, _ in reports} == {"same-seed"}
     assert set(ray_result["orchestration"]) >= {"start", "calls", "pg_wait_s"}
     assert live_flora_pgs() == []
@@ -144,7 +152,7 @@ def test_run_trial_on_both_executors(ray_local, flora_cache, tiny_config):
     steps = []
     on_ray = run_trial(tiny_config, "ray", progress=lambda step, m: steps.append(step))
     inline = run_trial(tiny_config, "inline")
-    assert on_ray["metrics"] == inline["metrics"]
+    assert same(on_ray["metrics"], inline["metrics"])
     assert steps == [10, 20, 20]
 
 
@@ -169,5 +177,5 @@ def test_two_trials_in_flight_respect_max_concurrency(ray_local, flora_cache, ti
         outcomes.append(wait_outcome(ex, 90))
         assert ex.free_slots() == 2
     assert sorted(o.key for o in outcomes) == ["a", "b"] and all(o.ok for o in outcomes), outcomes
-    assert outcomes[0].result["metrics"] == outcomes[1].result["metrics"]  # same config and seed
+    assert same(outcomes[0].result["metrics"], outcomes[1].result["metrics"])  # same config and seed
     assert live_flora_pgs() == []

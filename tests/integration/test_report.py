@@ -1,4 +1,4 @@
-"""``flora report`` on a real small sweep, a partial one, an empty one and an unknown one (issue #7, item 4).
+"""``flora report`` on a real small sweep, a partial one, an empty one and an unknown one.
 
 One module-scoped sweep: a tiny spec of two methods × two budgets × two seeds (4 trials, 8 trial runs of
 flora's real offline trial), multi-objective so the Pareto front is drawn. The partial and empty cases
@@ -41,8 +41,8 @@ parameters:
   query.budget: {{values: [10, 20]}}
 base:
   env: {{name: walker-walk}}
-  bank: {{steps: 3000}}
-  psi0: {{queries: 50}}
+  bank: {{steps: 10000}}
+  psi0: {{queries: 100}}
   query: {{rounds: 2}}
   eval: {{pairs: 100, epic_transitions: 100}}
 seeds: 2

@@ -1,4 +1,4 @@
-"""The report and the MLflow UI in headless Chromium (issue #7, item 4).
+"""The report and the MLflow UI in headless Chromium.
 
 A real bundled sweep (``alpha_ablation.yaml --smoke --inline``: 2 tiny LoRA trials with the alpha dial)
 is reported, the report directory is served by ``python -m http.server`` and the same MLflow store by

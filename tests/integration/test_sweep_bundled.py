@@ -1,8 +1,8 @@
-"""Every bundled spec (sweeps/*.yaml) runs with ``--smoke --inline`` (issue #5, item 5; style.md §10 rule 10).
+"""Every bundled spec (sweeps/*.yaml) runs with ``--smoke --inline``, so no bundled spec rots.
 
 ``--smoke`` shrinks a spec to 2 tiny trials of flora's real offline or online trial (online: a few
-thousand env steps of SAC + PEBBLE, ψ0 pretrained online where the spec gives none, issue #6). The
-MLflow layout of each smoke run is checked in detail (orchestration.md §5.2).
+thousand env steps of SAC + PEBBLE, ψ0 pretrained online where the spec gives none). The
+MLflow layout of each smoke run is checked in detail (docs/reference-notes.md, 'MLflow layout').
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
     _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online)
-    if online:  # issue #7 on the online tier: the report draws the eval curves from this real sweep
+    if online:  # the report on the online tier: it draws the eval curves from this real sweep
         from dashboards.report import build_report
 
         rep = build_report(name, tmp_path / "report", f"sqlite:///{tmp_path}/mlflow.db",
@@ -55,7 +55,7 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
 
 
 def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False) -> None:
-    env = "multi" if "env.name" in spec["parameters"] else "walker-walk"  # orchestration.md §5.2
+    env = "multi" if "env.name" in spec["parameters"] else "walker-walk"  # experiment flora/<env>/<name>
     exp = client.get_experiment_by_name(f"flora/{env}/{name}")
     assert exp is not None
     (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")

@@ -1,4 +1,4 @@
-"""Pure controller logic (issue #5, item 2): retries, seed means, Pareto bookkeeping, pruning, staleness.
+"""Pure controller logic: retries, seed means, Pareto bookkeeping, pruning, staleness.
 
 The trials here are a small stand-in function of this file (``stub_trial``), NOT flora's offline trial:
 these tests check what the controller does with outcomes (failure, pruning, several seeds, several
@@ -260,3 +260,13 @@ def test_a_trial_asked_past_run_cap_by_a_race_is_withdrawn(stores, monkeypatch):
     assert states == {0: TrialState.COMPLETE, 1: TrialState.COMPLETE, 2: TrialState.FAIL}
     assert study.trials[2].user_attrs["flora.withdrawn"] is True and "mlflow_run_id" not in study.trials[2].user_attrs
     assert [r.data.tags["optuna.trial_number"] for r in _children(client, result)] == ["0"]
+
+
+def test_an_undefined_objective_says_why():
+    """A chance-normalised objective is NaN when ψ0 is at chance: the FAIL reason names ψ0's score and the fix."""
+    from sweeps.controller import _undefined_why
+
+    why = _undefined_why("retention", [{"psi0": {"metrics": {"pref_acc/original": 0.424}}}])
+    assert "0.424" in why and "psi0.queries" in why and "bank.steps" in why
+    assert "pref_acc/target" in _undefined_why("style_gain", [{"psi0": {"metrics": {"pref_acc/target": 0.5}}}])
+    assert _undefined_why("pref_acc/target", [{}]) == ""

@@ -1,4 +1,4 @@
-"""Two controllers, one Postgres study (issue #5, item 6): they share the work.
+"""Two controllers, one Postgres study: they share the work.
 
 A fresh pair of databases (Optuna, MLflow) is created on 127.0.0.1:5432 for the test and dropped after
 (the ``databases`` fixture of conftest.py). Both controllers run ``flora sweep run`` on the same grid spec
@@ -46,7 +46,7 @@ def test_two_controllers_share_one_study(databases, tmp_path, tmp_path_factory):
                            f"run_offline_trial; run_offline_trial(trial_config({TINY!r}))"],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert warm.returncode == 0, warm.stderr[-2000:]
-    cmd = [sys.executable, "-m", "flora.cli", "sweep", "run", str(spec), "--inline", "--storage", storage,
+    cmd = [sys.executable, "-m", "flora_cli", "sweep", "run", str(spec), "--inline", "--storage", storage,
            "--tracking-uri", tracking]
     procs = [subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
              for _ in range(2)]

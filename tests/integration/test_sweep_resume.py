@@ -1,4 +1,4 @@
-"""Crash-safe resume with the real offline trial (issue #5, item 6; orchestration.md §4.3).
+"""Crash-safe resume with the real offline trial (docs/reference-notes.md, 'Resume routine').
 
 * SIGKILL the controller process mid-sweep, rerun the same command: exactly ``run_cap`` COMPLETE
   trials, one FINISHED child run per COMPLETE trial number, the killed trial's run KILLED and the trial
@@ -72,7 +72,7 @@ def _children(tmp: Path, name: str):
 
 def test_sigkill_then_rerun_finishes_with_run_cap_complete(env):
     spec = _spec(env, "killed", [2, 4, 8])
-    cmd = [sys.executable, "-m", "flora.cli", *_args(env, spec)]
+    cmd = [sys.executable, "-m", "flora_cli", *_args(env, spec)]
     proc = subprocess.Popen(cmd, cwd=env, env={**os.environ, "PYTHONPATH": str(ROOT)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 300

@@ -1,4 +1,4 @@
-"""Sweep spec validation (issue #5, items 1 and 6): the malformed corpus and the bundled specs.
+"""Sweep spec validation: the malformed corpus and the bundled specs.
 
 Every file in ``malformed/`` starts with ``# expect: <key path substring>``. ``flora sweep run`` on it
 must exit 2 with one line that names that key, and create nothing: no Optuna database (so no study and
@@ -92,7 +92,7 @@ def test_spec_hash_ignores_operational_keys_only():
 
 def test_online_spec_errors_name_their_key(tmp_path, capsys, monkeypatch):
     """Online sweeps validate like offline ones: a wrong online key or a contradicting base.mode is exit 2,
-    nothing written (issue #6)."""
+    nothing written."""
     monkeypatch.chdir(tmp_path)
     spec = ROOT / "sweeps" / "online_walker_cpu.yaml"
     for sets, key in ((["--set", "online.stepz=3"], "online.stepz"), (["--set", "mode=offline"], "base.mode"),

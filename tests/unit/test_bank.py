@@ -1,4 +1,4 @@
-"""Segment banks, their collection and the behaviour policies (issue #2, items 5 and 6)."""
+"""Segment banks, their collection and the behaviour policies."""
 
 from __future__ import annotations
 
@@ -500,7 +500,7 @@ def test_agent_bank_spans_more_of_walkers_return_range_than_noisy():
 def test_bank_agents_trains_and_saves_snapshots(tmp_path, capsys):
     """`flora bank agents`, tiny: the step-0 actor is untrained, later ones differ, the set loads back."""
     from flora.agents.snapshots import load_snapshots, read_manifest
-    from flora.cli import main
+    from flora_cli.main import main
 
     out = tmp_path / "set"
     argv = ["bank", "agents", "--env", "cheetah", "--steps", "200", "--snapshots", "0,100,200", "--eval-episodes", "1",

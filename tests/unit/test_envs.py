@@ -1,4 +1,4 @@
-"""FloraEnv over the six paper tasks and EnvWorker (issue #2, items 2 and 4; algorithms.md §8)."""
+"""FloraEnv over the six paper tasks and EnvWorker (docs/reference-notes.md, 'Environments')."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Ground-truth evaluation (flora/rewards/evaluation.py): returns, preference accuracy, EPIC (algorithms.md §7)."""
+"""Ground-truth evaluation (flora/rewards/evaluation.py): returns, preference accuracy, EPIC (docs/metrics.md)."""
 
 from __future__ import annotations
 
@@ -97,7 +97,7 @@ def test_adding_a_state_function_becomes_gamma_g_of_next_state():
 
 def test_potential_shaping_is_removed():
     # Shaped reward r̂(s,a) + γΦ(s') - Φ(s): the (s,a) part goes through canonicalize_learned, and the s'-only term
-    # γΦ(s') canonicalises to itself up to a constant (centring, algorithms.md §7). The identity above cancels it.
+    # γΦ(s') canonicalises to itself up to a constant (centring only). The identity above cancels it.
     obs, act, next_obs = transitions()
     phi = g
     shaped = canon(lambda x: nonlinear(x) - phi(x[:, :D_O]), obs, act, next_obs) + GAMMA * phi(next_obs)

@@ -191,10 +191,10 @@ def test_bundled_psi0_still_matches_its_own_task(tmp_path):
 
 
 def test_a_failed_json_write_leaves_no_temp_file(tmp_path):
-    from flora.cli import _write_json_atomic
+    from flora.files import write_json
 
     target = tmp_path / "r.json"
     (target / "x").mkdir(parents=True)  # a non-empty directory cannot be replaced by a file
     with pytest.raises(OSError):
-        _write_json_atomic(target, {"a": 1})
+        write_json(target, {"a": 1})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.json"]

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 import hostile_files as hf
-from flora.cli import main
+from flora_cli.main import main
 
 
 class WorkStarted(AssertionError):
@@ -29,7 +29,7 @@ def tripwires(monkeypatch):
         raise WorkStarted("the command started work before refusing its input")
 
     monkeypatch.setattr("flora.preferences.bank.collect_bank", trip)
-    monkeypatch.setattr("flora.trial.TrialCoordinator._pretrain", trip)
+    monkeypatch.setattr("flora.pretrain.pretrain_psi0", trip)
     monkeypatch.setattr("flora.trial.TrialCoordinator.eval_data", trip)
     monkeypatch.setattr("flora.online.trial.SAC", trip)
     monkeypatch.setattr("flora.online.pretrain.pretrain_online", trip)
@@ -184,7 +184,7 @@ def test_hostile_input_from_a_shell_prints_no_traceback(case, files, tmp_path):
     out.mkdir()
     cwd.mkdir()
     template, needles = CASES[case]
-    p = subprocess.run([sys.executable, "-m", "flora.cli", *_argv(template, files, out)], capture_output=True,
+    p = subprocess.run([sys.executable, "-m", "flora_cli", *_argv(template, files, out)], capture_output=True,
                        text=True, cwd=cwd, env={**os.environ, "FLORA_CACHE": str(cache), "OMP_NUM_THREADS": "1"})
     assert p.returncode == 2, p.stderr
     assert "Traceback" not in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -18,11 +18,6 @@ OBS, ACT = 4, 2
 RCFG = RewardConfig(lr=3e-3, batch_pairs=16, epochs=5, early_stop_acc=0.0)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 def psi0(seed: int = 0) -> RewardEnsemble:
     return RewardEnsemble(OBS + ACT, members=3, hidden=32, layers=3, seed=seed)
 

@@ -1,4 +1,4 @@
-"""LoRA and full adapters: invariants (style rule 10) and a peft cross-check (peft is a test oracle only)."""
+"""LoRA and full adapters: invariants and a peft cross-check (peft is a test oracle only)."""
 
 from __future__ import annotations
 
@@ -13,11 +13,6 @@ from flora.config import AdapterConfig
 from flora.errors import ConfigError, DataError
 from flora.rewards.adapters import ADAPTERS, FullAdapter, LoRAAdapter, LoRALinear, make_adapter
 from flora.rewards.nets import RewardEnsemble
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
 
 
 def small(seed: int = 0) -> RewardEnsemble:
@@ -41,7 +36,7 @@ def test_walker_rank16_has_20960_params_per_member():
     assert shapes == [((16, 30), (256, 16)), ((16, 256), (256, 16)), ((16, 256), (256, 16))]
     assert ad.num_trainable() == 20_960 == 4_576 + 8_192 + 8_192
     assert ad.num_trainable(per_member=False) == 3 * 20_960
-    assert isinstance(ens.members[0][6], nn.Linear)  # the output head stays plain (algorithms.md §5)
+    assert isinstance(ens.members[0][6], nn.Linear)  # the output head stays plain, as in the reference
 
 
 def test_attach_is_an_exact_no_op_and_freezes_psi0():

@@ -25,11 +25,6 @@ REFERENCE_SHA = {  # the authors' published files (flora/data/psi0/authors-walke
 }
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 def small(seed: int = 0) -> RewardEnsemble:
     return RewardEnsemble(10, members=2, hidden=16, layers=2, seed=seed)
 

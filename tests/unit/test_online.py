@@ -1,5 +1,5 @@
 """The online trial (flora/online): Algorithm 1's schedule and budget, evaluation, determinism,
-checkpoints and --resume, ψ0 pretraining, and the `flora train` CLI (issue #6). Inline roles, no Ray."""
+checkpoints and --resume, ψ0 pretraining, and the `flora train` CLI. Inline roles, no Ray."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from flora.cli import main
+from flora_cli.main import main
 from flora.config import trial_config
 from flora.errors import ConfigError
 from flora.metrics import MemorySink
@@ -35,6 +35,7 @@ def test_feedback_schedule_paper_cpu_and_explicit():
     assert feedback_schedule(tiny(**{"online.feedback_every": 600}), "dm_control") == [500, 1100]  # 1700 > steps
 
 
+@pytest.mark.e2e
 def test_online_trial_spends_the_budget_and_logs_curves():
     sink = MemorySink()
     r = run_online_trial(tiny(), sink=sink)
@@ -47,7 +48,11 @@ def test_online_trial_spends_the_budget_and_logs_curves():
     # the learned reward scored on the bank's held-out set at every evaluation, against ψ0's own scores
     first = r["curve"][0]
     assert set(r["psi0"]["metrics"]) == set(METRIC_NAMES[:-1])
-    assert 0.0 <= first["reward/epic/psi0"] <= 1.0 and first["reward/pref_acc/original"] > 0.5
+    # Two labels barely move a rank-16 adapter: the first evaluation scores close to ψ0 on the same pairs. (Not "above
+    # chance": this tiny bank holds out one episode, which one depends on the CPU's float rounding in the snapshot
+    # policies, and on an Intel AMX machine the authors' ψ0 ranks 0.46 of its 100 pairs.)
+    assert 0.0 <= first["reward/epic/psi0"] <= 1.0
+    assert abs(first["reward/pref_acc/original"] - r["psi0"]["metrics"]["pref_acc/original"]) <= 0.1
     assert all(c["reward/epic/psi0"] > 0 for c in r["curve"])  # the adapter has moved the reward off ψ0
     assert r["trainable_params"] == 20_960  # LoRA r=16 on the authors' 256x3 walker net
     assert r["env_steps"] == 1500
@@ -62,6 +67,7 @@ def test_online_trial_spends_the_budget_and_logs_curves():
     assert all(abs(c["eval/style_return"]) <= 1000.0 for c in r["curve"])  # cos(pitch) per step
 
 
+@pytest.mark.e2e
 def test_two_runs_are_identical():
     a, b = run_online_trial(tiny(seed=3)), run_online_trial(tiny(seed=3))
 
@@ -75,12 +81,14 @@ def test_two_runs_are_identical():
     assert json.dumps(c["curve"]) != json.dumps(a["curve"])
 
 
+@pytest.mark.e2e
 def test_true_reward_mode_uses_no_oracle():
     r = run_online_trial(tiny(**{"online.reward": "original", "online.steps": 600}))
     assert r["labels_used"] == 0 and r["rounds"] == [] and r["method"] == "sac/original"
     assert "eval/learned_return" not in r["metrics"] and [c["step"] for c in r["curve"]] == [500, 600]
 
 
+@pytest.mark.e2e
 def test_checkpoint_and_resume_continue_without_respending_labels(tmp_path):
     first = run_online_trial(tiny(**{"online.steps": 1000}), run_dir=tmp_path)
     assert (tmp_path / "checkpoint" / "meta.json").exists() and first["labels_used"] == 4
@@ -118,6 +126,7 @@ def _sets(d: dict, prefix: str = "") -> list[str]:
     return out
 
 
+@pytest.mark.e2e
 def test_train_cli_runs_refuses_to_overwrite_and_names_bad_keys(tmp_path, capsys):
     cfg = copy.deepcopy(TINY)
     cfg["online"]["steps"] = 600
@@ -139,6 +148,7 @@ def test_train_cli_runs_refuses_to_overwrite_and_names_bad_keys(tmp_path, capsys
     assert main(["train", str(bad)]) == 2 and "flora adapt" in capsys.readouterr().err
 
 
+@pytest.mark.e2e
 def test_pretrain_online_writes_psi0_d_orig_and_a_bank(tmp_path):
     from flora.preferences.bank import SegmentBank
     from flora.rewards.checkpoint import load_preferences, load_psi0
@@ -158,6 +168,7 @@ def test_pretrain_online_writes_psi0_d_orig_and_a_bank(tmp_path):
     assert main(argv) == 2  # --out now exists and is not empty
 
 
+@pytest.mark.e2e
 def test_metaworld_trial_reports_success_rate():
     cfg = trial_config({"mode": "online", "env": {"name": "button-press"}, "agent": {"hidden": 32, "batch": 32},
                         "online": {"reward": "original", "steps": 700, "seed_steps": 300, "eval_every": 700,
@@ -237,6 +248,7 @@ def probe():
     return trial
 
 
+@pytest.mark.e2e
 def test_query_candidates_default_to_b_prefs_100_complete_episodes(probe):
     from flora.config import OnlineConfig
 

@@ -1,4 +1,4 @@
-"""Replay buffer (lazy rewards, queries from recent complete episodes) and the k-NN state-entropy reward (issue #6)."""
+"""Replay buffer (lazy rewards, queries from recent complete episodes) and the k-NN state-entropy reward."""
 
 from __future__ import annotations
 
@@ -40,8 +40,8 @@ def test_only_labelled_rows_are_sampled():
         buf.add(np.full(3, i, np.float32), np.zeros(2, np.float32), np.zeros(3, np.float32), False, 0.0, [0, 0], 3, i - 30)
     assert buf.ready == 30 and buf.total == 35
     s = buf.sample(500, torch.Generator().manual_seed(0))
-    assert float(s["obs"][:, 0].max()) < 30  # the 5 pending rows are never drawn
-    np.testing.assert_array_equal(s["reward"].numpy(), s["obs"][:, 0].numpy() * 2)
+    assert float(s.obs[:, 0].max()) < 30  # the 5 pending rows are never drawn
+    np.testing.assert_array_equal(s.reward.numpy(), s.obs[:, 0].numpy() * 2)
     n = buf.relabel(lambda z: -z[:, 0])
     assert n == 35 and buf.ready == 35 and float(buf.reward[34]) == -34
 
@@ -51,7 +51,7 @@ def test_wrapped_buffer_samples_only_stored_labelled_rows():
     fill(buf, 50, 10)
     assert buf.size == 20 and buf.ready == 20
     s = buf.sample(1000, torch.Generator().manual_seed(1))
-    assert float(s["obs"][:, 0].min()) >= 30  # rows 0..29 were overwritten
+    assert float(s.obs[:, 0].min()) >= 30  # rows 0..29 were overwritten
 
 
 def test_query_segments_stay_within_one_episode_of_the_recent_complete_ones():
@@ -118,7 +118,7 @@ def test_buffer_state_round_trip():
     b = ReplayBuffer(50, 3, 2, STYLES)
     b.load_state_dict(a.state_dict())
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
-    assert all(torch.equal(x, y) for x, y in zip(a.sample(8, g1).values(), b.sample(8, g2).values()))
+    assert all(torch.equal(x, y) for x, y in zip(a.sample(8, g1), b.sample(8, g2)))
 
 
 @pytest.mark.parametrize("n,chunk", [(700, 16384), (700, 128), (50, 7)])

@@ -1,4 +1,4 @@
-"""SAC (flora/agents/sac.py): init, sampling maths, learning signal, resets and state (issue #6, item 1)."""
+"""SAC (flora/agents/sac.py): init, sampling maths, learning signal, resets and state."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from flora.agents.policy import NumpyActor
+from flora.agents.replay import ReplayBatch
 from flora.agents.sac import SAC, SACParams
 
 D_O, D_A = 5, 2
@@ -16,11 +17,11 @@ def agent(seed: int = 0, **kw) -> SAC:
     return SAC(SACParams(D_O, D_A, hidden=32, layers=2, batch=64, **kw), seed)
 
 
-def batch(n: int = 64, reward: float = 1.0, not_done: float = 0.0, seed: int = 0) -> dict:
+def batch(n: int = 64, reward: float = 1.0, not_done: float = 0.0, seed: int = 0) -> ReplayBatch:
     g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randn(n, D_O, generator=g), "act": torch.rand(n, D_A, generator=g) * 2 - 1,
-            "reward": torch.full((n,), reward), "next_obs": torch.randn(n, D_O, generator=g),
-            "not_done": torch.full((n,), not_done)}
+    return ReplayBatch(obs=torch.randn(n, D_O, generator=g), act=torch.rand(n, D_A, generator=g) * 2 - 1,
+                       reward=torch.full((n,), reward), next_obs=torch.randn(n, D_O, generator=g),
+                       not_done=torch.full((n,), not_done))
 
 
 def test_hidden_weights_are_orthogonal_and_biases_zero():
@@ -60,7 +61,7 @@ def test_critic_learns_a_terminal_reward(bf16):
     first = a.update(b)["sac/critic_loss"]
     for _ in range(400):
         m = a.update(b)
-    q = a._q(a.critic, b["obs"], b["act"]).detach()
+    q = a._q(a.critic, b.obs, b.act).detach()
     assert abs(float(q.mean()) - 0.7) < 0.05 and float((q - 0.7).abs().mean()) < 0.1
     assert m["sac/critic_loss"] < first / 10
 
@@ -73,14 +74,14 @@ def test_time_limit_ends_bootstrap():
         b = batch(reward=1.0, not_done=not_done)
         for _ in range(300):
             a.update(b)
-        qs.append(float(a._q(a.critic, b["obs"], b["act"]).mean().detach()))
+        qs.append(float(a._q(a.critic, b.obs, b.act).mean().detach()))
     assert qs[0] == pytest.approx(1.0, abs=0.1) and qs[1] > qs[0] + 0.15
 
 
 def test_temperature_moves_towards_the_target_entropy():
     a = agent(alpha_lr=1e-2)
     b = batch()
-    logp = a._sample(b["obs"])[1].detach()
+    logp = a._sample(b.obs)[1].detach()
     before = float(a.alpha.detach())
     a.update(b)
     entropy = float(-logp.mean())

@@ -23,11 +23,6 @@ from flora.types import PairBatch, Preferences, SegmentBatch
 OBS, ACT = 4, 2
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    torch.set_num_threads(1)
-
-
 def segments(rng: np.random.Generator, b: int, length: int, gt: float = 0.0) -> SegmentBatch:
     return SegmentBatch(rng.standard_normal((b, length, OBS)).astype(np.float32),
                         rng.uniform(-1, 1, (b, length, ACT)).astype(np.float32),

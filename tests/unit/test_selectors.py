@@ -1,4 +1,4 @@
-"""Query selectors (flora/preferences/selectors.py, algorithms.md §3) on constructed probabilities."""
+"""Query selectors (flora/preferences/selectors.py) on constructed probabilities."""
 
 from __future__ import annotations
 

@@ -133,6 +133,7 @@ def test_online_trial_at_seed0_does_not_replay_its_psi0_run():
     assert any(not np.array_equal(w0[k], w1[k]) for k in w0)
 
 
+@pytest.mark.e2e
 def test_pretrain_online_does_not_share_the_trials_first_actions(tmp_path):
     """The real ψ0 PEBBLE run: its replay buffer's first (random) actions are not the seed-0 trial's."""
     from flora.online.pretrain import pretrain_online

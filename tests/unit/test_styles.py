@@ -1,4 +1,4 @@
-"""Style rewards on known physics states (issue #2, item 3; algorithms.md §2.3)."""
+"""Style rewards on known physics states (docs/reference-notes.md, 'Style rewards')."""
 
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def test_registry_styles_all_exist():
 
 def test_every_style_has_a_docstring_citing_the_reference():
     for name, binder in STYLES.items():
-        assert binder.__doc__ and "§2.3" in binder.__doc__ and name in binder.__doc__
+        assert binder.__doc__ and "'Style rewards'" in binder.__doc__ and name in binder.__doc__
 
 
 def test_unknown_style_name_is_a_key_error(envs):
@@ -66,7 +66,7 @@ def test_walker_height_and_upright(envs, height, pitch):
     s = style_values(env.task.styles, model, data)
     assert s["walker/height"] == pytest.approx(height, abs=1e-9)
     assert s["walker/upright"] == pytest.approx(math.cos(pitch), abs=1e-9)
-    # The reference's obs[0] (torso xmat xx) and dm_control's own accessors agree (algorithms.md §2.3).
+    # The reference's obs[0] (torso xmat xx) and dm_control's own accessors agree.
     assert s["walker/upright"] == pytest.approx(float(physics.torso_upright()), abs=1e-12)
     assert s["walker/upright"] == pytest.approx(float(physics.named.data.xmat["torso", "xx"]), abs=1e-9)
     assert s["walker/height"] == pytest.approx(float(physics.named.data.xpos["torso", "z"]), abs=1e-12)

@@ -31,6 +31,7 @@ def run(cache, monkeypatch, tiny_trial):
     return _run
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("method", ["flora", "finetune", "surf", "flora+surf", "cotrain"])
 def test_every_method_runs_and_spends_exactly_its_budget(run, method):
     result, sink = run(method=method)
@@ -44,6 +45,7 @@ def test_every_method_runs_and_spends_exactly_its_budget(run, method):
     json.dumps(result)  # the result is JSON-able as written by `flora adapt --json`
 
 
+@pytest.mark.e2e
 def test_lora_trains_a_fraction_of_full(run):
     lora, _ = run(method="flora", **{"adapter.rank": 16})
     full, _ = run(method="finetune")
@@ -51,6 +53,7 @@ def test_lora_trains_a_fraction_of_full(run):
     assert full["trainable_params"] == 139777
 
 
+@pytest.mark.e2e
 def test_two_runs_same_seed_are_identical_and_seeds_differ(run):
     a, _ = run(seed=3)
     b, _ = run(seed=3)
@@ -60,6 +63,7 @@ def test_two_runs_same_seed_are_identical_and_seeds_differ(run):
     assert a["metrics"] != c["metrics"]
 
 
+@pytest.mark.e2e
 def test_alpha_dial_zero_is_psi0(run):
     result, _ = run(**{"eval.alphas": "0,1"})
     zero, one = result["alpha_dial"]

@@ -1,4 +1,4 @@
-"""Adapters: what part of ψ trains. ``ADAPTERS`` maps the config name to the class (style rule 6)."""
+"""Adapters: what part of ψ trains. ``ADAPTERS`` maps the config name to the class (unknown names raise)."""
 
 from __future__ import annotations
 

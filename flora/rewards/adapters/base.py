@@ -1,19 +1,22 @@
-"""The ``Adapter`` role: what part of the reward ensemble trains (style rules 2-4).
+"""The ``Adapter`` role: what part of the reward ensemble trains.
 
 An adapter is attached once to a :class:`~flora.rewards.nets.RewardEnsemble`; it wraps or unfreezes layers in
 place and from then on answers which parameters train, how to fold its deltas into the base weights for fast
-inference (``merge``/``unmerge``, explicit calls only, algorithms.md §9.18), and which tensors must be shipped
-between processes (``adapter_state``: numpy arrays, adapter-only; tensors never leave the learner).
+inference (``merge``/``unmerge``, explicit calls only, never a side effect of ``eval()``), and which tensors
+must be shipped between processes (``adapter_state``: numpy arrays, adapter-only; tensors never leave the learner).
 """
 
 from __future__ import annotations
 
-from typing import Mapping, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Mapping, Protocol, runtime_checkable
 
 import numpy as np
 from torch import nn
 
 from flora.errors import DataError
+
+if TYPE_CHECKING:
+    from flora.rewards.nets import RewardEnsemble
 
 
 @runtime_checkable
@@ -26,7 +29,7 @@ class Adapter(Protocol):
 
     name: str
 
-    def attach(self, ensemble: nn.Module) -> None:
+    def attach(self, ensemble: RewardEnsemble) -> None:
         """Wrap the target layers of every member in place and freeze everything else. Call once."""
 
     def trainable_parameters(self) -> list[nn.Parameter]:

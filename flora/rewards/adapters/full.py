@@ -1,4 +1,4 @@
-"""Full fine-tuning: every ψ0 parameter trains (the FT baseline, algorithms.md §5 "Baselines in code").
+"""Full fine-tuning: every ψ0 parameter trains (the FT baseline; docs/reference-notes.md, 'Baselines').
 
 There is no separate delta, so merge/unmerge are no-ops and the "adapter state" is the whole set of weights
 (139,777 per walker member; still small enough to ship between processes).
@@ -6,13 +6,16 @@ There is no separate delta, so merge/unmerge are no-ops and the "adapter state" 
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import TYPE_CHECKING, Mapping
 
 import numpy as np
 import torch
 from torch import nn
 
 from flora.rewards.adapters.base import check_state, require_attached
+
+if TYPE_CHECKING:
+    from flora.rewards.nets import RewardEnsemble
 
 
 class FullAdapter:
@@ -21,9 +24,9 @@ class FullAdapter:
     name = "full"
 
     def __init__(self) -> None:
-        self._ensemble: nn.Module | None = None
+        self._ensemble: RewardEnsemble | None = None
 
-    def attach(self, ensemble: nn.Module) -> None:
+    def attach(self, ensemble: RewardEnsemble) -> None:
         if self._ensemble is not None:
             raise RuntimeError("FullAdapter is already attached")
         for p in ensemble.parameters():
@@ -32,10 +35,12 @@ class FullAdapter:
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         require_attached(self._ensemble, self.name)
+        assert self._ensemble is not None  # for mypy: require_attached raised otherwise
         return list(self._ensemble.parameters())
 
     def num_trainable(self, per_member: bool = True) -> int:
         total = sum(p.numel() for p in self.trainable_parameters())
+        assert self._ensemble is not None  # for mypy: trainable_parameters() raised otherwise
         return total // len(self._ensemble.members) if per_member else total
 
     def merge(self) -> None:  # nothing to fold in
@@ -46,10 +51,12 @@ class FullAdapter:
 
     def adapter_state(self) -> dict[str, np.ndarray]:
         require_attached(self._ensemble, self.name)
+        assert self._ensemble is not None  # for mypy: require_attached raised otherwise
         return {k: v.cpu().numpy() for k, v in self._ensemble.psi0_state_dict().items()}
 
     def load_adapter_state(self, state: Mapping[str, np.ndarray]) -> None:
         require_attached(self._ensemble, self.name)
+        assert self._ensemble is not None  # for mypy: require_attached raised otherwise
         params = self._ensemble.psi0_parameters()
         check_state({k: tuple(p.shape) for k, p in params.items()}, state, "full fine-tune")
         with torch.no_grad():

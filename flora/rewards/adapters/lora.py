@@ -1,17 +1,18 @@
-"""LoRA on the reward ensemble's Linear layers: ψ = ψ0 + (α/r)·B A (FLoRA, algorithms.md §5).
+"""LoRA on the reward ensemble's Linear layers: ψ = ψ0 + (α/r)·B A (FLoRA).
 
 Our own small implementation rather than peft at runtime: importing peft pulls in transformers (+2.5-3 s per
 process, measured) against a <= 10 s trial target. peft stays a test oracle (tests/unit/test_lora.py) and a
 benchmark baseline (bench/reward.py).
 
-Differences from the reference (loralib, algorithms.md §5, §9):
+Differences from the reference (loralib; docs/reference-notes.md, 'LoRA in FLoRA'):
   * ``LoRALinear`` *wraps* the ψ0 ``nn.Linear`` (composition) instead of subclassing it, so ψ0 weights need no
     reloading and ``RewardEnsemble.psi0_state_dict`` can look through the wrapper.
-  * α is honoured (the reference fixed it at 16, §9.3) and can be dialled at evaluation time (``set_scale``).
-  * ``merge``/``unmerge`` are explicit (never a side effect of ``eval()``, §9.18). ``unmerge`` restores a copy of
+  * α is honoured (the reference fixed it at 16) and can be dialled at evaluation time (``set_scale``).
+  * ``merge``/``unmerge`` are explicit (never a side effect of ``eval()``). ``unmerge`` restores a copy of
     the ψ0 weight taken at ``merge`` time, so it is a *bitwise* inverse: subtracting the delta back would leave
     rounding residue in ψ0 that accumulates over many reward() calls in a long run.
-  * Trainable parameters are found by module type, never by a ``"lora_"`` name substring (style rule 4).
+  * Trainable parameters are found by module type, never by a ``"lora_"`` name substring (a name match can catch
+    or miss parameters by accident).
 
 State-dict keys after attach: ``members.{m}.{j}.base_layer.weight|bias`` (ψ0, frozen) and
 ``members.{m}.{j}.lora_A|lora_B``. ψ0 stays savable/loadable under its plain keys through
@@ -22,7 +23,7 @@ State-dict keys after attach: ``members.{m}.{j}.base_layer.weight|bias`` (ψ0, f
 from __future__ import annotations
 
 import math
-from typing import Mapping
+from typing import TYPE_CHECKING, Iterable, Mapping, cast
 
 import numpy as np
 import torch
@@ -30,6 +31,9 @@ from torch import nn
 
 from flora.errors import ConfigError
 from flora.rewards.adapters.base import check_state, require_attached
+
+if TYPE_CHECKING:
+    from flora.rewards.nets import RewardEnsemble
 
 
 class LoRALinear(nn.Module):
@@ -101,6 +105,7 @@ class LoRALinear(nn.Module):
     def unmerge(self) -> None:
         if not self.merged:
             return
+        assert self._psi0_weight is not None  # set by merge(), and self.merged is True
         self.base_layer.weight.copy_(self._psi0_weight)
         self._psi0_weight = None
         self.merged = False
@@ -112,7 +117,7 @@ class LoRALinear(nn.Module):
 def resolve_targets(targets: str, num_linear: int) -> list[int]:
     """Which Linear layers of a member get LoRA, as 0-based positions among its Linears (not Sequential indices).
 
-    "hidden" = every Linear but the output head (the reference, algorithms.md §5); "all" = every Linear;
+    "hidden" = every Linear but the output head (the reference); "all" = every Linear;
     "0,2" = the first and third Linear. Raises ConfigError("adapter.targets") for positions out of range.
     """
     if targets == "hidden":
@@ -145,23 +150,23 @@ class LoRAAdapter:
         if rank < 1 or alpha <= 0:
             raise ConfigError("adapter.rank" if rank < 1 else "adapter.alpha", f"bad LoRA rank/alpha {rank}/{alpha}")
         self.rank, self.alpha, self.targets, self.seed = int(rank), float(alpha), targets, int(seed)
-        self._ensemble: nn.Module | None = None
+        self._ensemble: RewardEnsemble | None = None
         self._layers: dict[str, LoRALinear] = {}
 
-    def attach(self, ensemble: nn.Module) -> None:
+    def attach(self, ensemble: RewardEnsemble) -> None:
         if self._ensemble is not None:
             raise RuntimeError("LoRAAdapter is already attached")
         for p in ensemble.parameters():
             p.requires_grad_(False)
         gen = torch.Generator().manual_seed(self.seed)
-        for i, member in enumerate(ensemble.members):
+        for i, member in enumerate(cast("Iterable[nn.Sequential]", ensemble.members)):  # build_member nets
             slots = [j for j, mod in enumerate(member) if isinstance(mod, nn.Linear)]
             if len(slots) != sum(1 for mod in member if isinstance(mod, (nn.Linear, LoRALinear))):
                 raise RuntimeError(f"member {i} already carries LoRA layers")
             for k in resolve_targets(self.targets, len(slots)):
                 j = slots[k]
-                member[j] = LoRALinear(member[j], self.rank, self.alpha, gen)
-                self._layers[f"members.{i}.{j}"] = member[j]
+                member[j] = LoRALinear(cast(nn.Linear, member[j]), self.rank, self.alpha, gen)
+                self._layers[f"members.{i}.{j}"] = cast(LoRALinear, member[j])
         self._ensemble = ensemble
 
     def layers(self) -> dict[str, LoRALinear]:
@@ -170,11 +175,13 @@ class LoRAAdapter:
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         require_attached(self._ensemble, self.name)
+        assert self._ensemble is not None  # for mypy: require_attached raised otherwise
         # Structural selection: every LoRALinear in the module tree, whatever its attribute names.
         return [p for mod in self._ensemble.modules() if isinstance(mod, LoRALinear) for p in (mod.lora_A, mod.lora_B)]
 
     def num_trainable(self, per_member: bool = True) -> int:
         total = sum(p.numel() for p in self.trainable_parameters())
+        assert self._ensemble is not None  # for mypy: trainable_parameters() raised otherwise
         return total // len(self._ensemble.members) if per_member else total
 
     @property

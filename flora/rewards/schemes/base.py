@@ -3,7 +3,9 @@
 A scheme gets a :class:`FitContext` from the :class:`~flora.rewards.learner.RewardLearner` (the ensemble with
 its adapter attached, the learner's persistent Adam, the reward config) plus the labelled buffer, the optional
 unlabelled pool and the learner's ``numpy.random.Generator``. All randomness (permutations, crops) comes from
-that generator, so a round is bitwise reproducible given the seed and thread count.
+that generator, so a round is bitwise reproducible given the seed and thread count. What a scheme needs from the
+queries themselves (stored segment length, the labelled window inside it, unlabelled pairs) it declares as a
+:class:`QueryNeeds`, which the preference loop (:mod:`flora.loop`) follows without knowing the scheme.
 
 Shared helpers here: numpy -> tensor conversion, per-member permutations (members train on their own shuffles
 of the same data, as B-Pref's ``train_reward``), an exhaust-then-reshuffle batch stream, and the one Adam step.
@@ -13,14 +15,49 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 from torch import nn
 
-from flora.config import RewardConfig
+from flora.config import RewardConfig, SchemeConfig
 from flora.types import PairBatch, Preferences
+
+if TYPE_CHECKING:
+    from flora.rewards.nets import RewardEnsemble
+
+
+@dataclass(frozen=True)
+class QueryNeeds:
+    """What a training scheme needs from each feedback round (its ``query_needs``; the loop reads nothing else).
+
+    Attributes:
+      stored: steps per stored segment, what the learner trains on.
+      window_start, window_len: the steps of a stored segment that the query selector scores and the oracle labels.
+      unlabelled_per_query: pairs drawn per asked pair that never reach the oracle (0: none).
+    """
+
+    stored: int
+    window_start: int
+    window_len: int
+    unlabelled_per_query: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.window_len >= 1 and self.window_start >= 0 and self.window_start + self.window_len <= self.stored
+                and self.unlabelled_per_query >= 0):
+            raise ValueError(f"inconsistent query needs {self}")
+
+    @classmethod
+    def labelled(cls, segment: int) -> "QueryNeeds":
+        """Labelled pairs of ``segment`` steps, labelled whole, and nothing else (supervised training)."""
+        return cls(segment, 0, segment)
+
+    def label_window(self, pairs: PairBatch) -> PairBatch:
+        """The labelled steps of stored ``pairs`` (the pairs themselves when the window is the whole segment)."""
+        if self.window_start == 0 and self.window_len == pairs.first.length:
+            return pairs
+        return pairs.window(self.window_start, self.window_start + self.window_len)
 
 
 @dataclass
@@ -35,7 +72,7 @@ class FitContext:
       bf16: run forward/backward under bfloat16 autocast (returns and losses stay float32).
     """
 
-    ensemble: nn.Module
+    ensemble: RewardEnsemble
     optimizer: torch.optim.Optimizer
     params: list[nn.Parameter]
     cfg: RewardConfig
@@ -66,12 +103,18 @@ class FitContext:
 class TrainingScheme(Protocol):
     """One feedback round of reward training.
 
+    ``query_needs`` (a classmethod: the trial asks it before any learner exists, which may be remote) says what
+    the scheme needs from each round's queries, for ``segment``-step label windows; the preference loop
+    (:mod:`flora.loop`) draws exactly that and knows nothing else about the scheme.
     ``fit`` returns scalar metrics (at least ``reward/loss``, ``reward/train_acc``, ``reward/steps``).
     ``labelled`` is the learner's whole buffer (old and new labels); ``unlabelled`` its pool of pairs that
     never reached the oracle (only SURF uses it; others ignore it).
     """
 
     name: str
+
+    @classmethod
+    def query_needs(cls, cfg: SchemeConfig, segment: int) -> QueryNeeds: ...
 
     def fit(self, ctx: FitContext, labelled: Preferences, unlabelled: PairBatch | None,
             rng: np.random.Generator) -> dict[str, float]: ...

@@ -24,6 +24,8 @@ class CotrainScheme(SupervisedScheme):
     """Supervised training on D_style plus a weighted D_orig term. ``d_orig`` is required."""
 
     name = "cotrain"
+    _correct: torch.Tensor | int  # D_orig counts: 0 at _begin, then per-member tensors (M,)
+    _valid: torch.Tensor | int
 
     def __init__(self, cfg: SchemeConfig | None = None, d_orig: Preferences | None = None):
         super().__init__(cfg)
@@ -42,6 +44,7 @@ class CotrainScheme(SupervisedScheme):
         self._loss_sum, self._correct, self._valid, self._batches = 0.0, 0, 0, 0
 
     def _auxiliary(self, ctx: FitContext) -> torch.Tensor | None:
+        assert self._orig is not None and self._stream is not None  # set by _begin, which fit calls first
         first, second, label = self._orig
         idx = torch.from_numpy(self._stream.next())
         y = label[idx]

@@ -13,7 +13,7 @@ import torch
 
 from flora.config import SchemeConfig
 from flora.rewards.bradley_terry import bt_loss, correct_counts, pair_logits
-from flora.rewards.schemes.base import FitContext, mean_accuracy, member_permutations, pair_tensors
+from flora.rewards.schemes.base import FitContext, QueryNeeds, mean_accuracy, member_permutations, pair_tensors
 from flora.types import PairBatch, Preferences
 
 
@@ -27,6 +27,11 @@ class SupervisedScheme:
 
     def __init__(self, cfg: SchemeConfig | None = None):
         self.cfg = cfg or SchemeConfig()
+
+    @classmethod
+    def query_needs(cls, cfg: SchemeConfig, segment: int) -> QueryNeeds:
+        """``segment``-step pairs, labelled whole; no unlabelled pairs."""
+        return QueryNeeds.labelled(segment)
 
     # Hooks for subclasses ------------------------------------------------------------------------
     def _begin(self, ctx: FitContext, rng: np.random.Generator) -> None:

@@ -30,12 +30,14 @@ Both passes run in chunks of pairs (gradient accumulation) so that each stays ca
 
 from __future__ import annotations
 
+from typing import cast
+
 import numpy as np
 import torch
 
 from flora.config import SchemeConfig
 from flora.rewards.bradley_terry import bt_loss, correct_counts, pair_logits
-from flora.rewards.schemes.base import BatchStream, FitContext, mean_accuracy, pair_tensors, pairs_per_chunk
+from flora.rewards.schemes.base import BatchStream, FitContext, QueryNeeds, mean_accuracy, pair_tensors, pairs_per_chunk
 from flora.types import PairBatch, Preferences
 
 
@@ -96,6 +98,14 @@ class SurfScheme:
 
     def __init__(self, cfg: SchemeConfig | None = None):
         self.cfg = cfg or SchemeConfig()
+
+    @classmethod
+    def query_needs(cls, cfg: SchemeConfig, segment: int) -> QueryNeeds:
+        """Pairs stored ``segment + 2·crop`` steps long so that every crop fits, labelled (and scored by the query
+        selector) on their central ``segment`` steps, and ``surf_unlabelled_ratio`` unlabelled pairs of the same
+        length per asked pair: the data this module's docstring describes."""
+        crop = cfg.surf_crop
+        return QueryNeeds(segment + 2 * crop, crop, segment, cfg.surf_unlabelled_ratio)
 
     def _crops(self, rng: np.random.Generator, shape: tuple[int, ...], stored: int,
                segment: int) -> tuple[torch.Tensor, ...]:
@@ -158,16 +168,17 @@ class SurfScheme:
             raise ValueError(f"SURF needs stored segments of segment + 2*crop steps with segment > crop; got {stored} "
                              f"steps with crop {cfg.surf_crop}")
         use_unlabelled = unlabelled is not None and len(unlabelled) > 0
-        if use_unlabelled and unlabelled.first.length != stored:
-            raise ValueError(f"unlabelled pairs are {unlabelled.first.length} steps, labelled ones {stored}")
+        pool = cast(PairBatch, unlabelled)  # read only where use_unlabelled, i.e. not None
+        if use_unlabelled and pool.first.length != stored:
+            raise ValueError(f"unlabelled pairs are {pool.first.length} steps, labelled ones {stored}")
 
         width = segment + cfg.surf_crop  # the longest crop; shorter ones are masked
         first, second = pair_tensors(labelled.pairs)
         label = torch.from_numpy(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
         lab_stream = BatchStream(n, members, rcfg.batch_pairs, rng)
         if use_unlabelled:
-            u_first, u_second = pair_tensors(unlabelled)
-            unl_stream = BatchStream(len(unlabelled), members, max(1, round(rcfg.batch_pairs * cfg.surf_mu)), rng)
+            u_first, u_second = pair_tensors(pool)
+            unl_stream = BatchStream(len(pool), members, max(1, round(rcfg.batch_pairs * cfg.surf_mu)), rng)
         central = torch.arange(cfg.surf_crop, cfg.surf_crop + segment)
 
         iterations = surf_iterations(cfg, n, rcfg.batch_pairs)
@@ -196,6 +207,6 @@ class SurfScheme:
             ctx.optimizer.step()
         return {"reward/loss": sup_sum / iterations, "reward/train_acc": mean_accuracy(correct, valid),
                 "reward/steps": float(iterations), "surf/iterations": float(iterations),
-                "surf/unlabelled": float(len(unlabelled)) if use_unlabelled else 0.0,
+                "surf/unlabelled": float(len(pool)) if use_unlabelled else 0.0,
                 "surf/pseudo_frac": frac_sum / iterations if use_unlabelled else 0.0,
                 "surf/pseudo_loss": pseudo_sum / iterations if use_unlabelled else 0.0}

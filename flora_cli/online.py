@@ -1,4 +1,4 @@
-"""`flora train` and `flora pretrain --online` (issue #6, items 4 and 6).
+"""The online tier's command, ``flora train`` (and the configuration ``flora pretrain --online`` shares).
 
 ``flora train CONFIG.yaml [--set key=value ...] [--out DIR] [--resume] [--executor inline|ray]``
 runs one online trial with a progress bar. DIR (default ``runs/<env>-<method>-seed<N>``) receives
@@ -11,28 +11,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
+from flora.config import parse_sets
 from flora.errors import ConfigError
-
-
-def load_yaml(path: str) -> dict[str, Any]:
-    from flora.cli import read_yaml_mapping
-
-    return read_yaml_mapping(path, "CONFIG")
+from flora.files import check_output, write_json, write_text
+from flora.safe_yaml import read_mapping
 
 
 def online_config(path: str | None, sets: list[str], extra: dict[str, Any] | None = None):
-    from flora.cli import _parse_sets
     from flora.config import trial_config
 
-    data = load_yaml(path) if path else {}
+    data = read_mapping(path, "CONFIG") if path else {}
     if data.get("mode", "online") != "online":
         raise ConfigError("mode", f"`flora train` runs online trials; {path} sets mode {data['mode']!r} "
                                   f"(use `flora adapt` for offline ones)")
-    overrides = {"mode": "online", **(extra or {}), **_parse_sets(sets)}
+    overrides = {"mode": "online", **(extra or {}), **parse_sets(sets)}
     return trial_config(data, **overrides)
 
 
@@ -41,13 +36,10 @@ def _trim_metrics(path: Path, step: int) -> None:
     if not path.exists():
         return
     keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= step]
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(ln + "\n" for ln in keep))
-    os.replace(tmp, path)
+    write_text(path, "".join(ln + "\n" for ln in keep))
 
 
 def run_train(cfg, out: Path, resume: bool, executor: str = "inline") -> dict[str, Any]:
-    from flora.cli import _write_json_atomic, check_output
     from flora.metrics import JsonlSink
     from flora.online.checkpoint import CKPT
     from flora.rewards.identity import check_psi0
@@ -74,7 +66,7 @@ def run_train(cfg, out: Path, resume: bool, executor: str = "inline") -> dict[st
         out.mkdir(parents=True, exist_ok=True)
         with JsonlSink(out / "metrics.jsonl") as sink:
             result = run_online_trial(cfg, sink=sink, progress=True, run_dir=out, resume=resume)
-    _write_json_atomic(out / "result.json", result)
+    write_json(out / "result.json", result)
     return result
 
 
@@ -92,8 +84,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_train_parser(sub: Any) -> None:
-    tr = sub.add_parser("train", help="one online trial: SAC + PEBBLE + FLoRA's Algorithm 1 (issue #6)")
+def add_parsers(sub: Any) -> None:
+    """``train``."""
+    tr = sub.add_parser("train", help="one online trial: SAC + PEBBLE + FLoRA's Algorithm 1")
     tr.add_argument("config", nargs="?", help="a YAML TrialConfig (mode online is implied)")
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any TrialConfig field by dotted path")
     tr.add_argument("--out", help="run directory (default runs/<env>-<method>-seed<N>)")

@@ -1,117 +1,15 @@
-"""The `flora` command line. Heavy imports happen inside handlers so `flora --help` stays instant.
-
-Exit codes: 0 success, 1 a trial or job failed, 2 bad input (unknown key, bad value, bad file) -
-with a one-line message naming the offending key, value or file and nothing half-written.
-"""
+"""The offline tier's commands: tasks, segment banks, ψ0 pretraining, reward scoring, ``flora adapt`` and the demo."""
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import shutil
-import sys
-import tempfile
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
-from flora.errors import ConfigError, FloraError
-
-
-def _write_json_atomic(path: Path, data: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, sort_keys=True, default=float)
-            fh.write("\n")
-        os.replace(tmp, path)
-    finally:  # a failed dump or rename must not leave the temp file beside the result
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def check_output(path: str | os.PathLike[str], key: str, kind: str = "file") -> Path:
-    """Refuse an output path that could not be written, before any work: ``kind`` "file" must not be a
-    directory, "dir" must be missing or an empty directory; the nearest existing ancestor must be a writable
-    directory. Creates nothing, so a refused command leaves no trace."""
-    out = Path(path)
-    if "\x00" in str(path):
-        raise ConfigError(key, "path contains a NUL character")
-    if kind == "file" and out.is_dir():
-        raise ConfigError(key, f"{out} is a directory, not a file path")
-    if kind == "dir" and out.exists():
-        if not out.is_dir():
-            raise ConfigError(key, f"{out} exists and is not a directory")
-        if any(out.iterdir()):
-            raise ConfigError(key, f"{out} exists and is not empty")
-    blocker = creation_blocker(out)
-    if blocker:
-        raise ConfigError(key, f"cannot create {out}: {blocker}")
-    return out
-
-
-def creation_blocker(path: Path) -> str | None:
-    """Why ``path`` could not be created (its nearest existing ancestor is a file, or not writable), or None.
-    Creates nothing; shared by output paths here and sqlite store files (sweeps.preflight)."""
-    parent = path.absolute().parent
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir():
-        return f"{parent} is a file, not a directory"
-    if not os.access(parent, os.W_OK | os.X_OK):
-        return f"{parent} is not writable"
-    return None
-
-
-def read_yaml_mapping(path: str | os.PathLike[str], key: str) -> dict[str, Any]:
-    """A YAML file that must hold a mapping, read by flora's bounded loader (size, nesting, aliases, duplicate
-    keys: :mod:`flora.safe_yaml`); every way it can fail is one ConfigError naming ``key`` and the file."""
-    from flora.safe_yaml import load_file
-
-    if not Path(path).exists():
-        raise ConfigError(key, f"{path} does not exist")
-    try:
-        data = load_file(path, "config")
-    except ConfigError as exc:
-        raise ConfigError(key, str(exc)) from None
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(key, f"{path} must hold a mapping of TrialConfig fields, got {type(data).__name__}")
-    return data
-
-
-def _build_dir(out: Path, build: Any) -> Any:
-    """``build(tmp)`` fills a sibling temp dir, which then replaces the (empty or missing) ``out``:
-    a crash or a bad input leaves nothing half-written at ``out``. Returns what ``build`` returned."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        value = build(tmp)
-        if out.exists():
-            out.rmdir()
-        os.rename(tmp, out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return value
-
-
-def _parse_sets(items: Sequence[str]) -> dict[str, Any]:
-    from flora.safe_yaml import load_text
-
-    out: dict[str, Any] = {}
-    for item in items or ():
-        if "=" not in item:
-            raise ConfigError(item, "--set takes key=value")
-        k, v = item.split("=", 1)
-        try:  # the bounded loader of config files: one line naming the key, whatever the value holds
-            out[k.strip()] = load_text(v, f"--set value {v[:80]!r}")
-        except ConfigError as exc:
-            raise ConfigError(k.strip(), str(exc)) from None
-    return out
+from flora.config import parse_sets
+from flora.errors import ConfigError
+from flora.files import build_dir, check_output, write_json
+from flora.safe_yaml import read_mapping
 
 
 # ------------------------------------------------------------------------------------ env / bank
@@ -154,6 +52,7 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         raise ConfigError("--bank", "required (or --online to pretrain ψ0 with PEBBLE on a live env)")
     from flora.config import trial_config
     from flora.preferences.bank import SegmentBank
+    from flora.pretrain import pretrain_psi0
     from flora.trial import TrialCoordinator
 
     out = check_output(args.out, "--out", "dir")
@@ -163,13 +62,13 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
                         "psi0": {"queries": args.queries}})
     coord = TrialCoordinator(cfg, progress=True)
     _, train, _ = coord.load_bank()
-    _build_dir(out, lambda tmp: coord._pretrain(train, tmp))
+    build_dir(out, lambda tmp: pretrain_psi0(cfg, train, tmp))
     print(f"psi0 written to {out} ({args.queries} original-reward queries, D_orig stored alongside)")
     return 0
 
 
 def _pretrain_online(args: argparse.Namespace) -> int:
-    from flora.online.cli import online_config
+    from flora_cli.online import online_config
     from flora.online.pretrain import pretrain_online
 
     if not args.env and not args.config:
@@ -181,7 +80,7 @@ def _pretrain_online(args: argparse.Namespace) -> int:
         extra["psi0.online_steps"] = args.steps
     cfg = online_config(args.config, args.set, extra)
     out = check_output(args.out, "--out", "dir")
-    result = _build_dir(out, lambda tmp: pretrain_online(cfg, tmp, progress=True))
+    result = build_dir(out, lambda tmp: pretrain_online(cfg, tmp, progress=True))
     m = result["metrics"]
     print(f"psi0 written to {out}: PEBBLE on {cfg.env.name}, {result['env_steps']} steps, {result['labels_used']} "
           f"original-reward labels (D_orig), eval/original_return {m.get('eval/original_return', float('nan')):.1f}; "
@@ -194,7 +93,7 @@ def adapt_config(args: argparse.Namespace):
     """Resolve a TrialConfig from --config YAML, the named flags and --set overrides (later wins)."""
     from flora.config import trial_config
 
-    data = read_yaml_mapping(args.config, "--config") if args.config else {}
+    data = read_mapping(args.config, "--config") if args.config else {}
     flags = {"env.name": args.env, "method": args.method, "adapter.rank": args.rank, "adapter.alpha": args.alpha,
              "query.budget": args.budget, "seed": args.seed, "bank.path": args.bank, "psi0.path": args.psi0,
              "eval.alphas": args.eval_alphas, "env.style": args.style, "adapter.kind": args.adapter,
@@ -202,7 +101,7 @@ def adapt_config(args: argparse.Namespace):
     overrides = {k: v for k, v in flags.items() if v is not None}
     if (args.adapter or args.scheme) and args.method is None:
         overrides["method"] = "custom"
-    overrides.update(_parse_sets(args.set))
+    overrides.update(parse_sets(args.set))
     return trial_config(data, **overrides)
 
 
@@ -234,7 +133,7 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         print(f"  scale x{row['scale']:<5g} pref_acc/original {row['pref_acc/original']:.3f}  "
               f"pref_acc/target {row['pref_acc/target']:.3f}")
     if args.json:
-        _write_json_atomic(Path(args.json), result)
+        write_json(Path(args.json), result)
     return 0
 
 
@@ -243,13 +142,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     import sweeps
 
     spec = Path(sweeps.__file__).resolve().parent / "quickstart.yaml"
+    from flora_cli.main import main
+
     return main(["sweep", "run", str(spec)] + (["--smoke"] if args.smoke else []))
 
 
-# ------------------------------------------------------------------------------------ parser
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="flora", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
+
+def add_parsers(sub: Any) -> None:
+    """``env``, ``bank``, ``pretrain``, ``reward``, ``adapt`` and ``demo``."""
 
     env = sub.add_parser("env", help="tasks").add_subparsers(dest="env_command", required=True)
     env.add_parser("list", help="print every task with its sizes and style names").set_defaults(func=cmd_env_list)
@@ -277,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     pt = sub.add_parser("pretrain", help="pretrain ψ0 on original-reward preferences: from a bank, or --online "
                                          "with PEBBLE on a live env")
     pt.add_argument("--bank", help="a segment bank (offline pretraining)")
-    pt.add_argument("--online", action="store_true", help="run PEBBLE on --env instead (issue #6)")
+    pt.add_argument("--online", action="store_true", help="run PEBBLE on --env instead")
     pt.add_argument("--env", help="with --online: the task")
     pt.add_argument("--steps", type=int, help="with --online: env steps (default psi0.online_steps)")
     pt.add_argument("--config", help="with --online: a YAML TrialConfig for agent/online settings")
@@ -316,39 +216,3 @@ def build_parser() -> argparse.ArgumentParser:
     demo = sub.add_parser("demo", help="the quickstart sweep (README's main job)")
     demo.add_argument("--smoke", action="store_true", help="2 tiny trials")
     demo.set_defaults(func=cmd_demo)
-
-    from flora.online.cli import add_train_parser
-
-    add_train_parser(sub)
-    try:
-        from sweeps.cli import add_sweep_parser
-    except ImportError:
-        add_sweep_parser = None
-    if add_sweep_parser is not None:
-        add_sweep_parser(sub)
-    try:
-        from dashboards.cli import add_report_parser
-    except ImportError:
-        add_report_parser = None
-    if add_report_parser is not None:
-        add_report_parser(sub)
-        from dashboards.runs import add_runs_parser
-
-        add_runs_parser(sub)
-    return p
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except FloraError as exc:
-        print(f"flora: error: {exc}", file=sys.stderr)
-        return exc.exit_code
-    except KeyboardInterrupt:
-        print("flora: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
