@@ -59,10 +59,10 @@ INT_LIMITS: dict[str, tuple[int, str]] = {
     "reward.epochs": _EPOCHS,
     "reward.initial_epochs": _EPOCHS,
     "adapter.rank": (4096, "at most the layer width, itself at most reward.hidden's limit"),
-    "scheme.surf_crop": (1000, "crop steps each side of a segment; no episode is longer than 1000 steps"),
-    "scheme.surf_iter_factor": (1_000_000, "1000x the SURF authors' factor (1000); more is days per round"),
-    "scheme.surf_max_iterations": (100_000_000, "a cap on iterations per round; 1e8 is already days"),
-    "scheme.surf_unlabelled_ratio": (10_000, "100x the SURF authors' 100 unlabelled pairs per label"),
+    "scheme.surf.crop": (1000, "crop steps each side of a segment; no episode is longer than 1000 steps"),
+    "scheme.surf.iter_factor": (1_000_000, "1000x the SURF authors' factor (1000); more is days per round"),
+    "scheme.surf.max_iterations": (100_000_000, "a cap on iterations per round; 1e8 is already days"),
+    "scheme.surf.unlabelled_ratio": (10_000, "100x the SURF authors' 100 unlabelled pairs per label"),
     "query.budget": (100_000, "oracle labels; the paper's largest budget is 10,000 (Meta-World) and every "
                               "label is a stored pair of segments"),
     "query.rounds": (100_000, "at most one round per label, so at most query.budget's limit"),
@@ -193,8 +193,8 @@ def memory_parts(cfg: Any) -> list[tuple[str, int, str]]:
         ("bank.steps", cfg.bank.steps * step_bytes, "the segment bank"),
     ]
     if cfg.scheme_kind == "surf":
-        parts.append(("scheme.surf_unlabelled_ratio",
-                      cfg.scheme.surf_unlabelled_ratio * per_round * 2 * (seg + 2 * cfg.scheme.surf_crop) * width * 4,
+        parts.append(("scheme.surf.unlabelled_ratio",
+                      cfg.scheme.surf.unlabelled_ratio * per_round * 2 * (seg + 2 * cfg.scheme.surf.crop) * width * 4,
                       "SURF's unlabelled pairs of one round"))
     if cfg.mode == "online":
         a = cfg.agent.resolved(s.suite)

@@ -134,48 +134,68 @@ class AdapterConfig:
 
 
 @dataclass(frozen=True)
-class SchemeConfig:
-    """How labels are used. ``kind`` "" = taken from ``method``.
+class SurfConfig:
+    """SURF's options (Park et al., ICLR 2022, "SURF: Semi-supervised Reward learning with Data Augmentation").
 
-    SURF defaults are the SURF authors' (Park et al., ICLR 2022, "SURF: Semi-supervised Reward learning with
-    Data Augmentation"; alinlab/SURF README run commands and config/train_PEBBLE_semi_dataaug.yaml). They are the
-    same on every suite on purpose: the authors' walker_walk run (100 labels, 10 per round) is their only
+    Defaults are the SURF authors' (alinlab/SURF README run commands and config/train_PEBBLE_semi_dataaug.yaml),
+    the same on every suite on purpose: the authors' walker_walk run (100 labels, 10 per round) is their only
     setting at a budget of flora's size (50-400 labels). Their hammer-v2 run (reward_update=20,
     inv_label_ratio=10) was sized for 10,000 labels at 50 per round; at budget 50 in 5 rounds a factor of 20
     would give SURF 26 iterations in all, fewer than the supervised arms' steps. Set them per sweep to use it.
-    ``surf_*`` fields reach nothing but the SURF scheme: ψ0 pretraining and the other schemes never read them.
+    They reach nothing but the SURF scheme: ψ0 pretraining and the other schemes never read them.
     """
 
-    kind: str = ""
-    surf_tau: float = 0.99  # pseudo-label confidence threshold (alinlab/SURF README: threshold_u=0.99)
-    surf_mu: float = 4.0  # unlabelled : labelled batch ratio (alinlab/SURF README: mu=4)
-    surf_lambda: float = 1.0  # weight of the pseudo-label loss (alinlab/SURF config: lambda_u=1)
+    tau: float = 0.99  # pseudo-label confidence threshold (alinlab/SURF README: threshold_u=0.99)
+    mu: float = 4.0  # unlabelled : labelled batch ratio (alinlab/SURF README: mu=4)
+    lambda_u: float = 1.0  # weight of the pseudo-label loss (alinlab/SURF config: lambda_u=1)
     # stored segments are segment + 2 * crop long; crop length ~ U{L-crop .. L+crop}
     # (alinlab/SURF config: dataaug_window=5, crop_range=5, so 60 steps stored around a 50-step segment)
-    surf_crop: int = 5
-    # Gradient iterations per round = ceil(surf_iter_factor * labelled pairs so far / reward.batch_pairs): the
-    # role of alinlab/SURF's reward_update (walker_walk README: reward_update=1000 over its fixed batch of 128).
-    # SURF's own budget, apart from reward.epochs, which the supervised arms and ψ0 pretraining share.
-    surf_iter_factor: int = 1000
+    crop: int = 5
+    # Gradient iterations per round = ceil(iter_factor * labelled pairs so far / reward.batch_pairs): the role of
+    # alinlab/SURF's reward_update (walker_walk README: reward_update=1000 over its fixed batch of 128). SURF's
+    # own budget, apart from reward.epochs, which the supervised arms and ψ0 pretraining share.
+    iter_factor: int = 1000
     # At most this many iterations per round; 0 = no cap (the authors' schedule). For cost studies only:
     # a cap changes the method, so results that use one must say so.
-    surf_max_iterations: int = 0
+    max_iterations: int = 0
     # unlabelled pairs drawn per labelled query, never sent to the oracle (alinlab/SURF walker_walk README:
     # inv_label_ratio=100)
-    surf_unlabelled_ratio: int = 100
-    cotrain_weight: float = 1.0  # weight of the D_orig loss in co-training
+    unlabelled_ratio: int = 100
+
+    def validate(self, prefix: str) -> None:
+        _check(0.5 <= self.tau <= 1.0, f"{prefix}tau", f"must be in [0.5, 1], got {self.tau}")
+        _check(self.mu > 0, f"{prefix}mu", f"must be > 0, got {self.mu}")
+        _check(self.lambda_u >= 0, f"{prefix}lambda_u", f"must be >= 0, got {self.lambda_u}")
+        _check(self.crop >= 0, f"{prefix}crop", f"must be >= 0, got {self.crop}")
+        _check(self.iter_factor >= 1, f"{prefix}iter_factor", f"must be >= 1, got {self.iter_factor}")
+        _check(self.max_iterations >= 0, f"{prefix}max_iterations",
+               f"must be >= 0 (0 = no cap), got {self.max_iterations}")
+        _check(self.unlabelled_ratio >= 1, f"{prefix}unlabelled_ratio", f"must be >= 1, got {self.unlabelled_ratio}")
+
+
+@dataclass(frozen=True)
+class CotrainConfig:
+    """Co-training's option: the original-preference loss is added with this weight (FLoRA paper's baseline)."""
+
+    weight: float = 1.0  # weight of the D_orig loss
+
+    def validate(self, prefix: str) -> None:
+        _check(self.weight >= 0, f"{prefix}weight", f"must be >= 0, got {self.weight}")
+
+
+@dataclass(frozen=True)
+class SchemeConfig:
+    """How labels are used. ``kind`` "" = taken from ``method``; each scheme's options live in its own section
+    (``scheme.surf.*``, ``scheme.cotrain.*``), read by that scheme only."""
+
+    kind: str = ""
+    surf: SurfConfig = field(default_factory=SurfConfig)
+    cotrain: CotrainConfig = field(default_factory=CotrainConfig)
 
     def validate(self, prefix: str) -> None:
         _check(self.kind in ("",) + SCHEMES, f"{prefix}kind", f"unknown scheme {self.kind!r}; choose from {list(SCHEMES)}")
-        _check(0.5 <= self.surf_tau <= 1.0, f"{prefix}surf_tau", f"must be in [0.5, 1], got {self.surf_tau}")
-        _check(self.surf_mu > 0, f"{prefix}surf_mu", f"must be > 0, got {self.surf_mu}")
-        _check(self.surf_lambda >= 0, f"{prefix}surf_lambda", f"must be >= 0, got {self.surf_lambda}")
-        _check(self.surf_crop >= 0, f"{prefix}surf_crop", f"must be >= 0, got {self.surf_crop}")
-        _check(self.surf_iter_factor >= 1, f"{prefix}surf_iter_factor", f"must be >= 1, got {self.surf_iter_factor}")
-        _check(self.surf_max_iterations >= 0, f"{prefix}surf_max_iterations",
-               f"must be >= 0 (0 = no cap), got {self.surf_max_iterations}")
-        _check(self.surf_unlabelled_ratio >= 1, f"{prefix}surf_unlabelled_ratio", f"must be >= 1, got {self.surf_unlabelled_ratio}")
-        _check(self.cotrain_weight >= 0, f"{prefix}cotrain_weight", f"must be >= 0, got {self.cotrain_weight}")
+        self.surf.validate(f"{prefix}surf.")
+        self.cotrain.validate(f"{prefix}cotrain.")
 
 
 @dataclass(frozen=True)
@@ -461,16 +481,15 @@ class TrialConfig:
 
     def unread_fields(self) -> frozenset[str]:
         """Dotted fields the resolved method never reads: a full fine-tune ignores the LoRA shape
-        (``adapter.rank/alpha/targets``), ``scheme.surf_*`` reach only SURF and ``scheme.cotrain_weight`` only
+        (``adapter.rank/alpha/targets``), ``scheme.surf.*`` reach only SURF and ``scheme.cotrain.*`` only
         co-training. The one statement of that rule: sweeps collapse grid points that differ only here into one
         computation, and tracking tags and reports leave these fields out."""
         out: set[str] = set()
         if self.adapter_kind != "lora":
             out |= {"adapter.rank", "adapter.alpha", "adapter.targets"}
-        for f in dataclasses.fields(self.scheme):
-            if (f.name.startswith("surf_") and self.scheme_kind != "surf") or \
-                    (f.name == "cotrain_weight" and self.scheme_kind != "cotrain"):
-                out.add(f"scheme.{f.name}")
+        for section in ("surf", "cotrain"):
+            if self.scheme_kind != section:
+                out |= {f"scheme.{section}.{f.name}" for f in dataclasses.fields(getattr(self.scheme, section))}
         return frozenset(out)
 
 
@@ -550,6 +569,12 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
     return value
 
 
+# Keys of earlier releases, so that an old spec or config names its new key instead of failing as unknown.
+RENAMED = {**{f"scheme.surf_{k}": f"scheme.surf.{k}" for k in ("tau", "mu", "crop", "iter_factor", "max_iterations",
+                                                              "unlabelled_ratio")},
+           "scheme.surf_lambda": "scheme.surf.lambda_u", "scheme.cotrain_weight": "scheme.cotrain.weight"}
+
+
 def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from a nested dict; unknown keys and bad types name their dotted path."""
     data = dict(data or {})
@@ -558,6 +583,8 @@ def from_dict(cls: type, data: Mapping[str, Any] | None, prefix: str = "") -> An
     names = {f.name for f in dataclasses.fields(cls)}
     for k in data:
         if k not in names:
+            if f"{prefix}{k}" in RENAMED:
+                raise ConfigError(f"{prefix}{k}", f"renamed to {RENAMED[prefix + k]}")
             raise ConfigError(f"{prefix}{k}", f"unknown key; valid keys here are {sorted(names)}")
     for f in dataclasses.fields(cls):
         if f.name not in data:

@@ -30,7 +30,7 @@ base:
   bank: {steps: 10000}
   psi0: {path: authors/walker, queries: 200}
   reward: {epochs: 10}
-  scheme: {surf_iter_factor: 10, surf_unlabelled_ratio: 2, surf_mu: 1.0}
+  scheme: {surf: {iter_factor: 10, unlabelled_ratio: 2, mu: 1.0}}
   query: {rounds: 5}
   eval: {pairs: 500, epic_transitions: 256, epic_action_samples: 8}
 # Two trials side by side under Ray on a 2-CPU machine: each trial asks for 0.9 logical CPUs (its torch runs

@@ -54,7 +54,7 @@ ONLINE_METRICS = ("eval/original_return", "eval/style_return", "eval/success_rat
 UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage", "tracking_uri")
 # --smoke: tiny sizes (the issue's probe trial); searched size parameters become these constants.
 # SURF's iteration factor and pool shrink too: at its authors' sizes one SURF trial takes minutes.
-_SMOKE_SURF = {"scheme.surf_iter_factor": 20, "scheme.surf_unlabelled_ratio": 2}
+_SMOKE_SURF = {"scheme.surf.iter_factor": 20, "scheme.surf.unlabelled_ratio": 2}
 # bank and ψ0 large enough that ψ0 orders held-out original-reward pairs above chance (retention, the usual
 # objective, is undefined otherwise): 10k steps hold out two episodes; measured ψ0 pref_acc/original with 100 labels
 # 0.79 walker, 0.64 cheetah, where 3k steps and 50 labels gave 0.42 and 0.60

@@ -51,7 +51,7 @@ TINY_TRIAL = {
     "query": {"budget": 20, "rounds": 2},
     "eval": {"pairs": 200, "epic_transitions": 200, "epic_action_samples": 4},
     # SURF at test size: its authors' iteration factor (1000) is minutes per trial on 2 cores
-    "scheme": {"surf_iter_factor": 20, "surf_unlabelled_ratio": 2},
+    "scheme": {"surf": {"iter_factor": 20, "unlabelled_ratio": 2}},
 }
 
 

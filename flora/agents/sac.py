@@ -32,28 +32,34 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from flora.config import AgentConfig
 from flora.hardware import use_bf16
 from flora.agents.replay import ReplayBatch
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # reference sac.yaml; tanh-squashed into the range
 
 
+_DEFAULTS = AgentConfig(preset="cpu").resolved("dm_control")
+
+
 @dataclass(frozen=True)
 class SACParams:
-    """Resolved hyperparameters (see :class:`flora.config.AgentConfig` for presets and meanings)."""
+    """Resolved hyperparameters: what :meth:`flora.config.AgentConfig.resolved` gives for a suite, plus the sizes.
+    The values are declared once, in :class:`flora.config.AgentConfig` and its presets; the defaults here are those
+    of the CPU preset on DMC (for agents built directly, as tests and benchmarks do)."""
 
     obs_dim: int
     act_dim: int
-    hidden: int = 256
-    layers: int = 2
-    batch: int = 256
-    lr: float = 5e-4
-    alpha_lr: float = 1e-4
-    init_temperature: float = 0.1
-    discount: float = 0.99
-    tau: float = 0.005
-    target_every: int = 2
-    bf16: bool = True
+    hidden: int = _DEFAULTS["hidden"]
+    layers: int = _DEFAULTS["layers"]
+    batch: int = _DEFAULTS["batch"]
+    lr: float = _DEFAULTS["lr"]
+    alpha_lr: float = _DEFAULTS["alpha_lr"]
+    init_temperature: float = _DEFAULTS["init_temperature"]
+    discount: float = _DEFAULTS["discount"]
+    tau: float = _DEFAULTS["tau"]
+    target_every: int = _DEFAULTS["target_every"]
+    bf16: bool = _DEFAULTS["bf16"]
 
 
 def _orthogonal(out_f: int, in_f: int, gen: torch.Generator) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""The docker-compose topology on loopback, without containers: the cluster drill of issue #8.
+"""The docker-compose topology on loopback, without containers: the cluster drill of tests/integration/test_cluster_drill.py.
 
 :class:`LoopbackStack` starts, bound to 127.0.0.1 only and on free ports:
 

@@ -55,7 +55,11 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
 
 
 def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False) -> None:
-    env = "multi" if "env.name" in spec["parameters"] else "walker-walk"  # experiment flora/<env>/<name>
+    from flora.envs import registry
+
+    # experiment flora/<env>/<name>: "multi" when env.name is searched, else the base's task (walker by default)
+    base_env = registry.spec(spec.get("base", {}).get("env", {}).get("name", "walker-walk")).name
+    env = "multi" if "env.name" in spec["parameters"] else base_env
     exp = client.get_experiment_by_name(f"flora/{env}/{name}")
     assert exp is not None
     (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")

@@ -53,3 +53,30 @@ def test_round_trip_and_flatten():
     assert again == cfg
     flat = flatten(to_dict(cfg))
     assert flat["adapter.rank"] == 8 and flat["eval.alphas"] == [0.0, 0.5, 1.0]
+
+
+def test_old_scheme_keys_name_their_new_place():
+    """Scheme options are nested per scheme (scheme.surf.*, scheme.cotrain.*); an old flat key says where it went."""
+    with pytest.raises(ConfigError, match=r"scheme\.surf_tau: renamed to scheme\.surf\.tau"):
+        trial_config(**{"scheme.surf_tau": 0.9})
+    with pytest.raises(ConfigError, match=r"renamed to scheme\.cotrain\.weight"):
+        trial_config({"scheme": {"cotrain_weight": 0.5}})
+    assert trial_config(**{"scheme.surf.lambda_u": 0.5}).scheme.surf.lambda_u == 0.5
+
+
+def test_unread_fields_is_the_one_rule_of_what_a_method_ignores():
+    full = trial_config(method="finetune").unread_fields()
+    assert {"adapter.rank", "adapter.alpha", "adapter.targets", "scheme.surf.tau", "scheme.cotrain.weight"} <= full
+    lora_surf = trial_config(method="flora+surf").unread_fields()
+    assert "adapter.rank" not in lora_surf and "scheme.surf.tau" not in lora_surf and "scheme.cotrain.weight" in lora_surf
+    assert "scheme.cotrain.weight" not in trial_config(method="cotrain").unread_fields()
+
+
+def test_the_config_names_are_the_registries_names():
+    """The config validates names without importing torch; the registries map the same names to classes."""
+    from flora import config
+    from flora.rewards.adapters import ADAPTERS
+    from flora.rewards.schemes import SCHEMES
+
+    assert set(config.ADAPTERS) == set(ADAPTERS) and set(config.SCHEMES) == set(SCHEMES)
+    assert all(a in ADAPTERS and s in SCHEMES for a, s in METHODS.values())

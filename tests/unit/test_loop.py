@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from flora.config import OracleConfig, RewardConfig, SchemeConfig, trial_config
+from flora.config import OracleConfig, RewardConfig, SchemeConfig, SurfConfig, trial_config
 from flora.envs import registry
 from flora.loop import BankPairs, PairSource, PreferenceLoop, RecentEpisodes, round_sizes
 from flora.preferences.bank import SegmentBank
@@ -94,7 +94,7 @@ NEEDS = {"supervised": (schemes.SupervisedScheme, 0, 0), "cotrain": (schemes.Cot
 @pytest.mark.parametrize("scheme", sorted(NEEDS))
 def test_a_round_draws_what_the_old_feedback_round_drew(scheme, selector):
     cls, crop, ratio = NEEDS[scheme]
-    cfg = SchemeConfig(surf_crop=crop, surf_unlabelled_ratio=max(ratio, 1))
+    cfg = SchemeConfig(surf=SurfConfig(crop=crop, unlabelled_ratio=max(ratio, 1)))
     needs = cls.query_needs(cfg, 10)
     bank = synthetic_bank()
     old_l, old_o, old_rng = StubLearner(), teacher(), np.random.default_rng(11)
@@ -113,7 +113,7 @@ def test_a_round_draws_what_the_old_feedback_round_drew(scheme, selector):
 
 
 def test_the_shipped_schemes_declare_their_needs():
-    cfg = SchemeConfig(surf_crop=5, surf_unlabelled_ratio=100)
+    cfg = SchemeConfig(surf=SurfConfig(crop=5, unlabelled_ratio=100))
     assert schemes.query_needs("supervised", cfg, 50) == QueryNeeds(50, 0, 50, 0)
     assert schemes.query_needs("cotrain", cfg, 50) == QueryNeeds(50, 0, 50, 0)
     assert schemes.query_needs("surf", cfg, 50) == QueryNeeds(60, 5, 50, 100)  # alinlab/SURF: 60 stored, 50 labelled

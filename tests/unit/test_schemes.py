@@ -9,7 +9,7 @@ import pytest
 import torch
 from torch import nn
 
-from flora.config import RewardConfig, SchemeConfig, trial_config
+from flora.config import CotrainConfig, RewardConfig, SchemeConfig, SurfConfig, trial_config
 from flora.errors import ConfigError
 from flora.rewards.adapters import FullAdapter, LoRAAdapter
 from flora.rewards.bradley_terry import accuracy, bt_loss, pair_logits, soft_targets
@@ -150,7 +150,7 @@ def surf_data(seed: int, n: int = 12, nu: int = 30, stored: int = 14) -> tuple[P
 
 def test_surf_fit_runs_reference_iterations_and_never_reads_ground_truth():
     labelled, unlabelled = surf_data(0)
-    cfg = SchemeConfig(surf_crop=2, surf_tau=0.6, surf_mu=2.0, surf_iter_factor=5)
+    cfg = SchemeConfig(surf=SurfConfig(crop=2, tau=0.6, mu=2.0, iter_factor=5))
     m = make_scheme("surf", cfg).fit(context(epochs=5, batch_pairs=8), labelled, unlabelled, np.random.default_rng(0))
     assert m["reward/steps"] == math.ceil(5 * 12 / 8)
     assert 0.0 <= m["surf/pseudo_frac"] <= 1.0 and all(np.isfinite(v) for v in m.values())  # NaN gt fields unused
@@ -167,15 +167,15 @@ def test_surf_fit_runs_reference_iterations_and_never_reads_ground_truth():
 
 def test_surf_threshold_controls_pseudo_fraction_and_lora_works():
     labelled, unlabelled = surf_data(1)
-    low = make_scheme("surf", SchemeConfig(surf_crop=2, surf_tau=0.5, surf_iter_factor=2)).fit(
+    low = make_scheme("surf", SchemeConfig(surf=SurfConfig(crop=2, tau=0.5, iter_factor=2))).fit(
         context(batch_pairs=8), labelled, unlabelled, np.random.default_rng(0))
     assert low["surf/pseudo_frac"] == 1.0
     ctx = context(LoRAAdapter(rank=2, alpha=2, seed=0), batch_pairs=8)
-    m = make_scheme("surf", SchemeConfig(surf_crop=2, surf_tau=1.0, surf_iter_factor=2)).fit(
+    m = make_scheme("surf", SchemeConfig(surf=SurfConfig(crop=2, tau=1.0, iter_factor=2))).fit(
         ctx, labelled, None, np.random.default_rng(0))
     assert m["surf/pseudo_frac"] == 0.0 and m["reward/steps"] == 3
     with pytest.raises(ValueError, match="segment"):
-        make_scheme("surf", SchemeConfig(surf_crop=5)).fit(ctx, labelled, None, np.random.default_rng(0))
+        make_scheme("surf", SchemeConfig(surf=SurfConfig(crop=5))).fit(ctx, labelled, None, np.random.default_rng(0))
 
 
 def test_surf_chunked_pseudo_loss_matches_one_pass(monkeypatch):
@@ -183,7 +183,7 @@ def test_surf_chunked_pseudo_loss_matches_one_pass(monkeypatch):
     import flora.rewards.schemes.surf as surf
 
     labelled, unlabelled = surf_data(2)
-    cfg = SchemeConfig(surf_crop=2, surf_tau=0.5, surf_mu=3.0, surf_iter_factor=3)
+    cfg = SchemeConfig(surf=SurfConfig(crop=2, tau=0.5, mu=3.0, iter_factor=3))
     states, metrics = [], []
     for chunk in (10_000, 7):  # 24 unlabelled pairs per batch: one pass vs four chunks (7, 7, 7, 3)
         monkeypatch.setattr(surf, "pairs_per_chunk", lambda length, c=chunk: c)
@@ -203,11 +203,11 @@ def test_surf_budget_is_its_own_and_follows_the_authors_schedule():
     offline = [surf_iterations(walker, n, 128) for n in (10, 20, 30, 40, 50)]  # budget 50 in 5 rounds
     assert offline == [79, 157, 235, 313, 391] and sum(offline) == 1175
     assert sum(surf_iterations(walker, 5 * k, 128) for k in range(1, 11)) == 2155  # 10 rounds of 5
-    assert surf_iterations(SchemeConfig(surf_iter_factor=128), 3, 128) == 3  # exact multiple: no float round-up
-    assert surf_iterations(SchemeConfig(surf_iter_factor=1), 1, 128) == 1  # at least one
-    assert surf_iterations(SchemeConfig(surf_max_iterations=100), 50, 128) == 100
+    assert surf_iterations(SchemeConfig(surf=SurfConfig(iter_factor=128)), 3, 128) == 3  # exact multiple: no float round-up
+    assert surf_iterations(SchemeConfig(surf=SurfConfig(iter_factor=1)), 1, 128) == 1  # at least one
+    assert surf_iterations(SchemeConfig(surf=SurfConfig(max_iterations=100)), 50, 128) == 100
     labelled, unlabelled = surf_data(3)
-    cfg = SchemeConfig(surf_crop=2, surf_iter_factor=3)
+    cfg = SchemeConfig(surf=SurfConfig(crop=2, iter_factor=3))
     for epochs in (1, 50):
         m = make_scheme("surf", cfg).fit(context(epochs=epochs, batch_pairs=8), labelled, unlabelled,
                                          make_rng(0, "surf-fit"))
@@ -215,10 +215,10 @@ def test_surf_budget_is_its_own_and_follows_the_authors_schedule():
 
 
 def test_surf_fields_change_neither_the_supervised_nor_the_cotrain_arm():
-    """Bitwise: the other arms never read a surf_* field."""
+    """Bitwise: the other arms never read a scheme.surf field."""
     style, d_orig = linear_prefs(5), linear_prefs(6, b=20, length=10)
-    changed = SchemeConfig(surf_iter_factor=7, surf_max_iterations=2, surf_unlabelled_ratio=3, surf_tau=0.6,
-                           surf_mu=1.5, surf_lambda=0.25, surf_crop=1)
+    changed = SchemeConfig(surf=SurfConfig(iter_factor=7, max_iterations=2, unlabelled_ratio=3, tau=0.6, mu=1.5,
+                                           lambda_u=0.25, crop=1))
     for kind in ("supervised", "cotrain"):
         out = []
         for cfg in (SchemeConfig(), changed):
@@ -240,7 +240,7 @@ def test_surf_fields_do_not_reach_the_psi0_cache(tiny_trial, flora_cache):
     bank, train, _held = plain.load_bank()
     first = plain.psi0_dir(bank, train)
     surf = TrialCoordinator(trial_config(tiny_trial, method="surf", **{
-        "scheme.surf_iter_factor": 3, "scheme.surf_unlabelled_ratio": 2, "scheme.surf_tau": 0.7}))
+        "scheme.surf.iter_factor": 3, "scheme.surf.unlabelled_ratio": 2, "scheme.surf.tau": 0.7}))
     assert surf.psi0_dir(bank, train) == first
     assert [p.name for p in (flora_cache / "psi0").iterdir() if not p.name.startswith(".")] == [first.name]
 
@@ -261,13 +261,13 @@ def test_surf_pseudo_label_loss_trains_only_on_confident_pairs():
     p = 0.5 for every pair, so at τ = 0.6 it must leave the result bitwise equal to λ = 0."""
     labelled, distinct = surf_data(4)
     twins = PairBatch(distinct.first, distinct.first)
-    base = dict(surf_crop=2, surf_mu=2.0, surf_iter_factor=4)
-    off, _ = _trained_state(labelled, distinct, SchemeConfig(surf_lambda=0.0, surf_tau=0.5, **base))
-    on, m = _trained_state(labelled, distinct, SchemeConfig(surf_lambda=1.0, surf_tau=0.5, **base))
+    base = dict(crop=2, mu=2.0, iter_factor=4)
+    off, _ = _trained_state(labelled, distinct, SchemeConfig(surf=SurfConfig(lambda_u=0.0, tau=0.5, **base)))
+    on, m = _trained_state(labelled, distinct, SchemeConfig(surf=SurfConfig(lambda_u=1.0, tau=0.5, **base)))
     assert not _same(on, off)  # the pseudo-label loss is back-propagated
     assert m["surf/pseudo_frac"] == 1.0 and m["surf/pseudo_loss"] > 0
-    twin_off, _ = _trained_state(labelled, twins, SchemeConfig(surf_lambda=0.0, surf_tau=0.6, **base))
-    twin_on, m = _trained_state(labelled, twins, SchemeConfig(surf_lambda=1.0, surf_tau=0.6, **base))
+    twin_off, _ = _trained_state(labelled, twins, SchemeConfig(surf=SurfConfig(lambda_u=0.0, tau=0.6, **base)))
+    twin_on, m = _trained_state(labelled, twins, SchemeConfig(surf=SurfConfig(lambda_u=1.0, tau=0.6, **base)))
     assert _same(twin_on, twin_off)  # unconfident pairs contribute nothing
     assert m["surf/pseudo_frac"] == 0.0 and m["surf/pseudo_loss"] == 0.0
 
@@ -314,7 +314,7 @@ def test_surf_losses_see_random_crops_and_pseudo_labels_see_the_central_steps():
 
     ctx = context(batch_pairs=8)
     handles = [member[0].register_forward_hook(hook) for member in ctx.ensemble.members]
-    cfg = SchemeConfig(surf_crop=crop, surf_tau=0.5, surf_mu=1.0, surf_iter_factor=40)  # τ = 0.5 keeps every pair
+    cfg = SchemeConfig(surf=SurfConfig(crop=crop, tau=0.5, mu=1.0, iter_factor=40))  # τ = 0.5 keeps every pair
     m = make_scheme("surf", cfg).fit(ctx, labelled, pool, make_rng(0, "surf-fit"))
     for h in handles:
         h.remove()
@@ -346,7 +346,7 @@ def test_cotrain_requires_d_orig_and_trains_on_both():
     with pytest.raises(ConfigError, match="D_orig"):
         make_scheme("cotrain", SchemeConfig())
     style, d_orig = linear_prefs(3), linear_prefs(4, b=25, length=6)
-    m = make_scheme("cotrain", SchemeConfig(cotrain_weight=0.5), d_orig=d_orig).fit(
+    m = make_scheme("cotrain", SchemeConfig(cotrain=CotrainConfig(weight=0.5)), d_orig=d_orig).fit(
         context(epochs=3), style, None, np.random.default_rng(0))
     assert m["reward/steps"] == 3 * math.ceil(40 / 16)
     assert np.isfinite(m["cotrain/orig_loss"]) and 0 <= m["cotrain/orig_acc"] <= 1
@@ -375,7 +375,7 @@ def test_cotrain_keeps_the_original_preferences_that_plain_training_forgets():
 
     def orig_accuracy(weight: float) -> float:
         ctx = context(epochs=25)
-        make_scheme("cotrain", SchemeConfig(cotrain_weight=weight), d_orig=d_orig).fit(
+        make_scheme("cotrain", SchemeConfig(cotrain=CotrainConfig(weight=weight)), d_orig=d_orig).fit(
             ctx, style, None, make_rng(0, "cotrain-fit"))
         with torch.no_grad():
             return accuracy(pair_logits(ctx.ensemble, *halves), torch.from_numpy(held_out.label)).mean().item()

@@ -2,7 +2,7 @@
 
 Each minibatch step sees a minibatch of the new style labels *and* one of D_orig (the original-reward
 preference dataset, stored next to ψ0 by ``checkpoint.save_ensemble(d_orig=...)``; the FLoRA paper's
-co-training baseline): loss = CE_style + cotrain_weight · CE_orig. Epochs and early stop follow the supervised
+co-training baseline): loss = CE_style + scheme.cotrain.weight · CE_orig. Epochs and early stop follow the supervised
 scheme and look at the *style* set's accuracy only. D_orig batches come from a per-member stream that reshuffles
 when exhausted, so D_orig may be larger or smaller than the style set, and its segment length may differ.
 """
@@ -55,7 +55,7 @@ class CotrainScheme(SupervisedScheme):
         self._correct = self._correct + c
         self._valid = self._valid + v
         self._batches += 1
-        return self.cfg.cotrain_weight * loss
+        return self.cfg.cotrain.weight * loss
 
     def _metrics(self) -> dict[str, float]:
         if not self._batches:

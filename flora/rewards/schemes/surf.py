@@ -15,9 +15,9 @@ Per iteration, for every member separately (own permutations, own crops):
   * pseudo-labels from the member's own softmax on the *un-cropped central* ``segment`` steps (no grad), kept
     where max p ≥ τ; pseudo loss = mean over the whole unlabelled batch of CE·mask (on the cropped pairs), × λ.
 The members' losses are summed and one Adam step is taken. Iterations per round =
-ceil(``surf_iter_factor`` · n_labelled / batch_pairs), the authors' ``reward_update`` schedule
+ceil(``scheme.surf.iter_factor`` · n_labelled / batch_pairs), the authors' ``reward_update`` schedule
 (``train_PEBBLE_semi_dataaug.py``: n_labelled counts every label so far); no accuracy early stop (the authors
-comment theirs out). ``surf_max_iterations`` caps it for cost studies only.
+comment theirs out). ``scheme.surf.max_iterations`` caps it for cost studies only.
 
 Random draws per iteration, in order: labelled batch, labelled crops, unlabelled batch, unlabelled crops.
 
@@ -43,10 +43,10 @@ from flora.types import PairBatch, Preferences
 
 def surf_iterations(cfg: SchemeConfig, labelled: int, batch_pairs: int) -> int:
     """Iterations of one round with ``labelled`` pairs in the buffer: ceil(factor · labelled / batch), >= 1,
-    capped by ``surf_max_iterations`` when that is set. Integer arithmetic, so no float rounding at exact
+    capped by ``scheme.surf.max_iterations`` when that is set. Integer arithmetic, so no float rounding at exact
     multiples."""
-    n = max(1, -(-cfg.surf_iter_factor * labelled // batch_pairs))
-    return min(n, cfg.surf_max_iterations) if cfg.surf_max_iterations else n
+    n = max(1, -(-cfg.surf.iter_factor * labelled // batch_pairs))
+    return min(n, cfg.surf.max_iterations) if cfg.surf.max_iterations else n
 
 
 def draw_crops(rng: np.random.Generator, shape: tuple[int, ...], stored: int, segment: int,
@@ -102,14 +102,14 @@ class SurfScheme:
     @classmethod
     def query_needs(cls, cfg: SchemeConfig, segment: int) -> QueryNeeds:
         """Pairs stored ``segment + 2·crop`` steps long so that every crop fits, labelled (and scored by the query
-        selector) on their central ``segment`` steps, and ``surf_unlabelled_ratio`` unlabelled pairs of the same
+        selector) on their central ``segment`` steps, and ``scheme.surf.unlabelled_ratio`` unlabelled pairs of the same
         length per asked pair: the data this module's docstring describes."""
-        crop = cfg.surf_crop
-        return QueryNeeds(segment + 2 * crop, crop, segment, cfg.surf_unlabelled_ratio)
+        crop = cfg.surf.crop
+        return QueryNeeds(segment + 2 * crop, crop, segment, cfg.surf.unlabelled_ratio)
 
     def _crops(self, rng: np.random.Generator, shape: tuple[int, ...], stored: int,
                segment: int) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.from_numpy(a) for a in draw_crops(rng, shape, stored, segment, self.cfg.surf_crop))
+        return tuple(torch.from_numpy(a) for a in draw_crops(rng, shape, stored, segment, self.cfg.surf.crop))
 
     def _cropped_logits(self, ctx: FitContext, first: torch.Tensor, second: torch.Tensor, idx: torch.Tensor,
                         crops: tuple[torch.Tensor, ...], width: int) -> torch.Tensor:
@@ -128,7 +128,7 @@ class SurfScheme:
             for a in range(0, uidx.shape[1], chunk):
                 cidx = uidx[:, a:a + chunk, None]
                 label, keep = pseudo_labels(pair_logits(ctx.ensemble, first[cidx, central], second[cidx, central]),
-                                            self.cfg.surf_tau)
+                                            self.cfg.surf.tau)
                 labels.append(label)
                 keeps.append(keep)
         return torch.cat(labels, 1), torch.cat(keeps, 1)
@@ -151,7 +151,7 @@ class SurfScheme:
             with ctx.autocast():
                 logits = self._cropped_logits(ctx, first, second, uidx.gather(1, sel), part, width)
                 loss = bt_loss(logits, pseudo.gather(1, sel), 0.0, weight=keep.gather(1, sel))
-                loss = loss * (self.cfg.surf_lambda * sel.shape[1] / bu)
+                loss = loss * (self.cfg.surf.lambda_u * sel.shape[1] / bu)
             ctx.backward(loss)
             total += float(loss.detach().mean())
         return total
@@ -163,23 +163,23 @@ class SurfScheme:
         if n == 0:
             raise ValueError("SURF fit needs at least one labelled pair")
         stored = labelled.pairs.first.length
-        segment = stored - 2 * cfg.surf_crop
-        if segment - cfg.surf_crop < 1:
+        segment = stored - 2 * cfg.surf.crop
+        if segment - cfg.surf.crop < 1:
             raise ValueError(f"SURF needs stored segments of segment + 2*crop steps with segment > crop; got {stored} "
-                             f"steps with crop {cfg.surf_crop}")
+                             f"steps with crop {cfg.surf.crop}")
         use_unlabelled = unlabelled is not None and len(unlabelled) > 0
         pool = cast(PairBatch, unlabelled)  # read only where use_unlabelled, i.e. not None
         if use_unlabelled and pool.first.length != stored:
             raise ValueError(f"unlabelled pairs are {pool.first.length} steps, labelled ones {stored}")
 
-        width = segment + cfg.surf_crop  # the longest crop; shorter ones are masked
+        width = segment + cfg.surf.crop  # the longest crop; shorter ones are masked
         first, second = pair_tensors(labelled.pairs)
         label = torch.from_numpy(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
         lab_stream = BatchStream(n, members, rcfg.batch_pairs, rng)
         if use_unlabelled:
             u_first, u_second = pair_tensors(pool)
-            unl_stream = BatchStream(len(pool), members, max(1, round(rcfg.batch_pairs * cfg.surf_mu)), rng)
-        central = torch.arange(cfg.surf_crop, cfg.surf_crop + segment)
+            unl_stream = BatchStream(len(pool), members, max(1, round(rcfg.batch_pairs * cfg.surf.mu)), rng)
+        central = torch.arange(cfg.surf.crop, cfg.surf.crop + segment)
 
         iterations = surf_iterations(cfg, n, rcfg.batch_pairs)
         sup_sum = pseudo_sum = frac_sum = 0.0
