@@ -215,7 +215,8 @@ class SweepController:
         self._requeue()
 
     def _launch(self, trial) -> None:
-        from flora.config import ConfigError, trial_config
+        from flora.config import trial_config
+        from flora.errors import ConfigError
 
         s = self.sweep
         params = dict(trial.params)

@@ -33,15 +33,17 @@ import os
 import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, Mapping, cast
+from typing import Any, Literal, Mapping, cast, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, ValidationError
 
 from flora.errors import ConfigError
+from flora.validation import dotted, error_message
 from sweeps.limits import SEED_MAX, check_size, replicate_seeds
 from sweeps.space import Dimension, SpecError, grid_size, parse_space, resolve, searched
 
-SAMPLERS = ("tpe", "gp", "nsga2", "random", "grid", "bruteforce")
+Sampler = Literal["tpe", "gp", "nsga2", "random", "grid", "bruteforce"]
+SAMPLERS = get_args(Sampler)
 # What a trial reports (flora.trial.final_metrics; the online tier: flora.online.trial; docs/metrics.md).
 OFFLINE_METRICS = ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target", "epic/style", "epic/psi0",
                    "retention", "retention_raw", "style_gain", "style_gain_raw", "trainable_params", "labels_used",
@@ -73,43 +75,55 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+Goal = Literal["minimize", "maximize"]
+
+
 class MetricModel(_Strict):
-    name: StrictStr
-    goal: Literal["minimize", "maximize"]
+    name: StrictStr = Field(description="a metric trials report (docs/metrics.md); a final/ prefix is accepted")
+    goal: Goal = Field(description="minimize | maximize")
 
 
 class EarlyTerminateModel(_Strict):
-    type: Literal["median", "hyperband"]
-    # The per-round metric to prune on; default = the objective. Offline trials evaluate the objective only
-    # at the end, so pruning them needs a per-round metric such as reward/train_acc (with its goal).
-    metric: StrictStr | None = None
-    goal: Literal["minimize", "maximize"] | None = None  # of ``metric``; default = the objective's goal
-    min_iter: StrictInt | None = Field(None, ge=1)  # in steps = labels used
-    max_iter: StrictInt | None = Field(None, ge=1)
-    eta: StrictInt = Field(3, ge=2)
-    n_startup_trials: StrictInt = Field(5, ge=0)
+    type: Literal["median", "hyperband"] = Field(description="Optuna's MedianPruner | HyperbandPruner")
+    metric: StrictStr | None = Field(None, description=(
+        "the per-round metric to prune on; default = the objective. Offline trials evaluate the objective only "
+        "at the end, so pruning them needs a per-round metric such as reward/train_acc (with its goal)"))
+    goal: Goal | None = Field(None, description="of metric; default = the objective's goal")
+    min_iter: StrictInt | None = Field(None, ge=1, description="no pruning before this step (steps = labels used)")
+    max_iter: StrictInt | None = Field(None, ge=1, description="hyperband's max_resource, in steps")
+    eta: StrictInt = Field(3, ge=2, description="hyperband's reduction factor")
+    n_startup_trials: StrictInt = Field(5, ge=0, description="median: trials that complete before any is pruned")
 
 
 class SpecModel(_Strict):
-    name: StrictStr = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,99}$")
-    description: StrictStr = ""
-    mode: Literal["offline", "online"] = "offline"
-    method: Literal[SAMPLERS] = "tpe"  # type: ignore[valid-type]
-    seed: StrictInt = Field(0, ge=0, le=SEED_MAX)  # the sampler's: numpy seeds are 32-bit
-    metric: MetricModel | None = None
-    metrics: list[MetricModel] | None = Field(None, min_length=1)
-    parameters: dict[str, Any]
-    base: dict[str, Any] = Field(default_factory=dict)
-    seeds: Any = None  # list[int] or a count; checked by sweeps.limits.replicate_seeds for a clearer message
-    run_cap: StrictInt | None = Field(None, ge=1)
-    max_concurrency: StrictInt = Field(1, ge=1)
-    max_retries: StrictInt = Field(1, ge=0)
-    early_terminate: EarlyTerminateModel | None = None
-    resources: dict[str, Any] | None = None
-    storage: StrictStr | None = None
-    tracking_uri: StrictStr | None = None
-    # per-value settings of a parameter: {param: {value: {dotted.key: setting}}} (sweeps.space.apply_cases)
-    cases: dict[str, dict[Any, dict[str, Any]]] | None = None
+    name: StrictStr = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,99}$", description=(
+        "the Optuna study name; MLflow experiment flora/<env>/<name>"))
+    description: StrictStr = Field("", description="free text, shown in reports")
+    mode: Literal["offline", "online"] = Field("offline", description=(
+        "offline (flora adapt on a bank) | online (flora train: SAC + PEBBLE + Algorithm 1)"))
+    method: Sampler = Field("tpe", description="the Optuna sampler: " + " | ".join(get_args(Sampler)))
+    seed: StrictInt = Field(0, ge=0, le=SEED_MAX, description="the sampler's seed (numpy seeds are 32-bit)")
+    metric: MetricModel | None = Field(None, description="the objective (or give metrics)")
+    metrics: list[MetricModel] | None = Field(None, min_length=1, description="two or more objectives: a Pareto "
+                                                                              "study")
+    parameters: dict[str, Any] = Field(description=(
+        "TrialConfig keys by dotted path -> value, values, or a distribution (sweeps/space.py)"))
+    base: dict[str, Any] = Field(default_factory=dict, description="a nested TrialConfig dict every trial starts from")
+    seeds: Any = Field(None, description=(
+        "replicates per trial: a list of seeds, or a count n = seeds 0..n-1; the objective is their mean"))
+    run_cap: StrictInt | None = Field(None, ge=1, description=(
+        "COMPLETE (+PRUNED) trials to reach; grid/bruteforce default to the grid size"))
+    max_concurrency: StrictInt = Field(1, ge=1, description="trial runs (replicates) in flight")
+    max_retries: StrictInt = Field(1, ge=0, description="re-runs of a failed or lost trial, with identical params")
+    early_terminate: EarlyTerminateModel | None = Field(None, description="pruning (single-objective only)")
+    resources: dict[str, Any] | None = Field(None, description="-> the trials' resources section")
+    storage: StrictStr | None = Field(None, description=(
+        "the Optuna storage URL (--storage and $FLORA_OPTUNA_STORAGE win over it; default "
+        "sqlite:///.flora/optuna.db); ${VAR} and ${VAR:-default} expand"))
+    tracking_uri: StrictStr | None = Field(None, description=(
+        "the MLflow tracking URI (--tracking-uri and $MLFLOW_TRACKING_URI win over it; default sqlite:///mlflow.db)"))
+    cases: dict[str, dict[Any, dict[str, Any]]] | None = Field(None, description=(
+        "per-value settings of a parameter: {param: {value: {dotted.key: setting}}} (sweeps.space.apply_cases)"))
 
 
 @dataclass(frozen=True)
@@ -200,28 +214,18 @@ def load_spec(path: str | Path, sets: Mapping[str, Any] | None = None) -> Sweep:
     return parse_spec(data)
 
 
-def _loc(loc: tuple) -> str:
-    out = ""
-    for part in loc:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
-
-
 def _schema_errors(exc: ValidationError) -> SpecError:
+    """Every schema error, worded as trial-config errors are (flora.validation), the first one leading."""
     lines = []
     for err in exc.errors():
-        key = _loc(err["loc"])
-        if err["type"] == "extra_forbidden":
-            msg = "unknown key"
-        elif err["type"] == "missing":
-            msg = "required key is missing"
-        elif key == "seed" and err["type"] in ("greater_than_equal", "less_than_equal"):
+        key = dotted(err["loc"])
+        if key == "seed" and err["type"] in ("greater_than_equal", "less_than_equal"):
             msg = f"the sampler's seed must be in [0, 2**32 - 1] (Optuna seeds numpy with it), got {err['input']}"
         elif err["type"] == "string_pattern_mismatch" and key == "name":
             msg = (f"{err['input']!r}: use letters, digits and . _ + - (it names the Optuna study and the MLflow "
                    "experiment), starting with a letter or digit, at most 100 characters")
         else:
-            msg = err["msg"]
+            msg = error_message(err)
         lines.append((key, msg))
     key, msg = lines[0]
     more = "".join(f"\n  {k}: {m}" for k, m in lines[1:])

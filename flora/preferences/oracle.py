@@ -57,7 +57,7 @@ class ScriptedTeacher:
     """B-Pref's scripted teacher on the target reward ``original + style_weight * style``.
 
     Args:
-      cfg: the teacher's noise model (β, γ, ε_mistake, ε_skip, ε_equal); validated here.
+      cfg: the teacher's noise model (β, γ, ε_mistake, ε_skip, ε_equal), valid by construction.
       budget: how many pairs may be asked in total (>= 0).
       rng: the teacher's own generator; it is the only source of label noise.
       style_weight: per-step target = original + style_weight * style. 0 gives original-only labels (ψ0 pretraining
@@ -73,7 +73,6 @@ class ScriptedTeacher:
     """
 
     def __init__(self, cfg: OracleConfig, budget: int, rng: np.random.Generator, style_weight: float = 1.0):
-        cfg.validate("oracle.")
         if budget < 0:
             raise ValueError(f"budget must be >= 0, got {budget}")
         self.cfg = cfg

@@ -35,5 +35,15 @@ def test_bad_adapt_input_exits_2_and_caches_nothing(tmp_path, args, key):
 def test_help_is_fast_and_lists_commands(tmp_path):
     p = _flora("--help", cwd=tmp_path)
     assert p.returncode == 0
-    for cmd in ("adapt", "bank", "env", "pretrain", "reward", "demo"):
+    for cmd in ("adapt", "bank", "env", "pretrain", "reward", "demo", "config"):
         assert cmd in p.stdout
+
+
+def test_config_keys_explains_every_key_and_refuses_an_unknown_one(tmp_path):
+    p = _flora("config", "keys", "adapter", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr
+    assert "adapter.rank" in p.stdout and "LoRA rank" in p.stdout and "query.budget" not in p.stdout
+    p = _flora("config", "keys", "--sweep", "early_terminate", cwd=tmp_path)
+    assert p.returncode == 0 and "early_terminate.n_startup_trials" in p.stdout
+    p = _flora("config", "keys", "adapterr", cwd=tmp_path)
+    assert p.returncode == 2 and "adapterr" in p.stderr and len(p.stderr.strip().splitlines()) == 1

@@ -80,3 +80,51 @@ def test_the_config_names_are_the_registries_names():
 
     assert set(config.ADAPTERS) == set(ADAPTERS) and set(config.SCHEMES) == set(SCHEMES)
     assert all(a in ADAPTERS and s in SCHEMES for a, s in METHODS.values())
+
+
+def test_every_key_has_a_help_string_and_the_docs_list_them_all():
+    """One schema system documents itself: each trial-config and sweep-spec key has a type and a help string, and
+    docs/config.md is what `flora config keys --format markdown` prints (regenerate it when a field changes)."""
+    from pathlib import Path
+
+    from flora_cli.keys import markdown, sweep_docs, trial_docs
+
+    docs = trial_docs() + sweep_docs()
+    assert {"adapter.rank", "scheme.surf.tau", "online.query_episodes", "metric.goal", "early_terminate.metric"} <= \
+        {d.key for d in docs}
+    missing = [d.key for d in docs if not d.help.strip()]
+    assert not missing, f"keys without a help string: {missing}"
+    assert {d.key for d in trial_docs() if d.type != "section"} == set(flatten(to_dict(trial_config())))
+    doc = Path(__file__).resolve().parents[2] / "docs" / "config.md"
+    assert doc.read_text() == markdown(), "docs/config.md is stale: flora config keys --format markdown > docs/config.md"
+
+
+def test_declared_ranges_show_in_the_help():
+    from flora_cli.keys import trial_docs
+
+    by_key = {d.key: d for d in trial_docs()}
+    assert by_key["oracle.gamma"].type == "float in (0.0, 1.0]" and by_key["adapter.rank"].type == "int > 0"
+    assert by_key["query.selector"].type == "'uniform' | 'disagreement' | 'entropy'"
+
+
+@pytest.mark.parametrize("overrides,key,words", [
+    ({"adapter.rank": True}, "adapter.rank", "expected an integer, got True"),  # YAML's `yes` is not 1
+    ({"reward.lr": False}, "reward.lr", "expected a number, got False"),
+    ({"reward.lr": float("nan")}, "reward.lr", "must be a finite number"),
+    ({"query.selector": "kcenter"}, "query.selector", "must be 'uniform', 'disagreement' or 'entropy'"),
+    ({"oracle.gamma": 0}, "oracle.gamma", "must be > 0.0, got 0"),
+    ({"adapter": 3}, "adapter", "expected a mapping, got 3"),
+    ({"adapter.rankk": 4}, "adapter.rankk", "valid keys here are ['alpha', 'kind', 'rank', 'targets']"),
+    ({"scheme.surf.tauu": 1}, "scheme.surf.tauu", "valid keys here are ['crop', 'iter_factor', 'lambda_u'"),
+])
+def test_schema_errors_are_one_line_in_flora_words(overrides, key, words):
+    with pytest.raises(ConfigError) as err:
+        trial_config(**overrides)
+    assert err.value.key == key and words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_yaml_and_shell_forms_coerce_as_before():
+    cfg = trial_config(**{"reward.bf16": "false", "adapter.rank": 4.0, "adapter.alpha": 8, "env.name": "cheetah",
+                          "eval.alphas": "0.5, 1"})
+    assert cfg.reward.bf16 is False and cfg.adapter.rank == 4 and isinstance(cfg.adapter.rank, int)
+    assert cfg.adapter.alpha == 8.0 and isinstance(cfg.adapter.alpha, float) and cfg.eval.alphas == (0.5, 1.0)

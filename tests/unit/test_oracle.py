@@ -190,9 +190,9 @@ def test_same_seed_same_labels():
 
 
 def test_rejects_bad_config_and_budget():
-    from flora.errors import ConfigError
+    from pydantic import ValidationError
 
-    with pytest.raises(ConfigError, match="oracle.gamma"):
-        teacher(OracleConfig(gamma=0.0))
+    with pytest.raises(ValidationError, match="gamma"):  # a section is valid by construction
+        OracleConfig(gamma=0.0)
     with pytest.raises(ValueError):
         teacher(budget=-1)
