@@ -21,6 +21,7 @@
 #   mlflow            MLflow server on Postgres; serves artifacts from the `mlartifacts` volume
 #   ray-head          Ray head: GCS, dashboard and Jobs API (8265); the job drivers run here
 #   ray-worker        Ray workers; scale with --scale ray-worker=N
+#   ray-gpu-worker    a Ray worker with the host's GPUs, only with `--profile gpu`
 #   optuna-dashboard  the study, live; reachable only through dashboard-proxy
 #   dashboard-proxy   Caddy: Host and Origin allow-lists and Basic authentication in front of
 #                     optuna-dashboard, which has neither (docker/dashboard-proxy/Caddyfile)
@@ -146,6 +147,31 @@ services:
     environment: *ray-env
     volumes:
       - flora-cache:/cache
+    depends_on:
+      ray-head:
+        condition: service_healthy
+    restart: unless-stopped
+
+  ray-gpu-worker:
+    <<: *flora
+    # A Ray worker with the host's NVIDIA GPUs (NVIDIA Container Toolkit), started only with the profile:
+    #   docker compose --profile gpu up --build -d
+    # Trials reach it by reserving GPUs (resources.learner_gpus / coordinator_gpus, fractions share a card);
+    # resources.device auto then computes on the GPU the role was given. The image's torch must be a CUDA build
+    # (the PyPI wheel for Linux x86_64 is).
+    profiles: [gpu]
+    command: >-
+      ray start --address=ray-head:6379 --num-cpus=${RAY_GPU_WORKER_CPUS:-4}
+      --num-gpus=${RAY_GPU_WORKER_GPUS:-1} --block
+    shm_size: 2gb
+    environment: *ray-env
+    volumes:
+      - flora-cache:/cache
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - {driver: nvidia, count: all, capabilities: [gpu]}
     depends_on:
       ray-head:
         condition: service_healthy

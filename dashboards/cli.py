@@ -21,7 +21,7 @@ def add_report_parser(subparsers) -> argparse.ArgumentParser:
                               description="Read a sweep's MLflow runs (and its Optuna study) and write "
                                           "DIR/index.html, DIR/report.md and DIR/figures/*.png; the same "
                                           "files are logged as report/ artifacts of the sweep's parent run.")
-    p.add_argument("sweep", help="sweep (Optuna study) name, e.g. quickstart or quickstart-smoke")
+    p.add_argument("sweep", help="sweep (Optuna study) name, e.g. quickstart or quickstart-smoke, or its spec file")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
     p.add_argument("--tracking-uri", default=None, metavar="URL",
                    help="MLflow tracking URI (default $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db)")
@@ -48,13 +48,16 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")  # one bar per results file is noise
 
-    rep = build_report(args.sweep, out, args.tracking_uri, args.storage, log_artifacts=args.log)
+    from flora.errors import FloraError
+    from orchestration.store_layout import study_name
+
+    try:
+        rep = build_report(study_name(args.sweep), out, args.tracking_uri, args.storage, log_artifacts=args.log)
+    except FloraError as exc:  # an unknown sweep: nothing written
+        print(f"flora: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     d = rep.data
-    if d.parent is None:
-        print(f"flora: no sweep named {d.name!r} in {d.tracking_uri}"
-              + (f"; sweeps there: {', '.join(d.known)}" if d.known else "; no sweeps there"))
-    else:
-        print(f"sweep {d.name}: {d.status_line()}")
+    print(f"sweep {d.name}: {d.status_line()}")
     for note in d.notes:
         print(f"  note: {note}")
     for key, reason in rep.skipped.items():

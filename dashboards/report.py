@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from dashboards.tables import ONLINE_METRICS, TrialRecord, number
+from flora.errors import FloraError
 from orchestration import store_layout as layout
 
 PARENT_TAG = "mlflow.parentRunId"  # what orchestration.tracking writes (MLflow's own nesting tag)
@@ -293,6 +294,9 @@ def build_report(name: str, out_dir: str | Path, tracking_uri: str | None = None
     tracking = resolve(tracking_uri, TRACKING_ENV, DEFAULT_TRACKING_URI)
     store = resolve(storage, STORAGE_ENV, DEFAULT_STORAGE)
     data = load_sweep(name, tracking, store, storage_explicit=bool(storage or os.environ.get(STORAGE_ENV)))
+    if data.parent is None:  # before anything is written: a report of no sweep would only mislead
+        there = f"sweeps there: {', '.join(data.known)}" if data.known else "no sweeps there"
+        raise FloraError("; ".join([f"no sweep named {name!r} in {tracking}", *data.notes, there]))
     out = Path(out_dir)
     (out / "figures").mkdir(parents=True, exist_ok=True)
     rep = Report(data, out)
@@ -353,10 +357,7 @@ td.best{background:#d8f3dc;font-weight:bold}td.worst{background:#fde2e1;font-sty
 def _header(rep: Report) -> tuple[str, list[str], list[str]]:
     """(title, meta lines, status lines) shared by both pages."""
     d = rep.data
-    if d.parent is None:
-        known = ", ".join(d.known) if d.known else "none"
-        status = [f"No sweep named {d.name!r} in {d.tracking_uri}. Sweeps there: {known}."]
-        return f"flora report: {d.name}", [f"tracking URI {d.tracking_uri}"], status
+    assert d.parent is not None  # build_report refuses a sweep without one before writing
     meta = [d.spec.get("description", ""), f"experiment {d.experiment_name} (id {d.experiment_id}), parent run "
             f"sweep:{d.name} ({d.parent.info.run_id}), tracking URI {d.tracking_uri}",
             f"objectives: " + ", ".join(f"{m} ({g})" for m, g in zip(d.metric_names, d.directions)),

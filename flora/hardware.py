@@ -11,8 +11,13 @@ disables it everywhere.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import os
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import torch
 
 
 @functools.cache
@@ -40,3 +45,46 @@ def use_bf16(requested: bool) -> bool:
     if mode == "force":
         return bool(requested)
     return bool(requested) and cpu_has_fast_bf16()
+
+
+# ------------------------------------------------------------------------------------------------ devices
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(requested: str) -> torch.device:
+    """The torch device a computing role uses for ``resources.device``.
+
+    ``cpu`` is always the CPU; ``cuda`` is the first CUDA device this process sees (under Ray, the GPUs the role
+    reserved: Ray sets CUDA_VISIBLE_DEVICES per actor, to none when it reserved none) and an error naming the key
+    when it sees none; ``auto`` is ``cuda`` when one is visible, else ``cpu``. On a machine without CUDA every
+    choice but ``cuda`` is the CPU, so CPU results are bitwise what they were before devices existed.
+    """
+    import torch
+
+    from flora.errors import ConfigError
+
+    if requested not in DEVICES:
+        raise ConfigError("resources.device", f"must be one of {list(DEVICES)}, got {requested!r}")
+    visible = torch.cuda.is_available()
+    if requested == "cuda" and not visible:
+        raise ConfigError("resources.device", "cuda was asked for, but this process sees no CUDA device (under Ray, "
+                                              "give the role GPUs: resources.learner_gpus / coordinator_gpus > 0)")
+    return torch.device("cuda" if requested == "cuda" or (requested == "auto" and visible) else "cpu")
+
+
+def bf16_on(device: torch.device, requested: bool) -> bool:
+    """Whether bf16 autocast runs on ``device``: on a GPU when the card multiplies bf16 (Ampere and later), on
+    the CPU by :func:`use_bf16`'s rule."""
+    if device.type == "cuda":
+        import torch
+
+        return bool(requested) and os.environ.get("FLORA_BF16", "auto").strip().lower() != "off" and \
+            torch.cuda.is_bf16_supported()
+    return use_bf16(requested)
+
+
+def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextManager:
+    """bf16 autocast on ``device`` when ``enabled`` (already resolved by :func:`bf16_on`), else a no-op."""
+    import torch
+
+    return torch.autocast(device.type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()

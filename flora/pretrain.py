@@ -38,11 +38,12 @@ def psi0_streams(bank_seed: int) -> Streams:
     return Streams(bank_seed, PSI0_ROLE)
 
 
-def psi0_learner_spec(in_dim: int, reward: RewardConfig, segment: int, seed: int, threads: int) -> LearnerSpec:
+def psi0_learner_spec(in_dim: int, reward: RewardConfig, segment: int, seed: int, threads: int,
+                      device: str = "cpu") -> LearnerSpec:
     """A freshly initialised ensemble (``psi0_dir`` "") under the full adapter and the supervised scheme. Their
     configs are the defaults: neither reads one, so ψ0 never depends on a trial's adapter or scheme settings."""
     return LearnerSpec("", in_dim, PSI0_ADAPTER, PSI0_SCHEME, reward, AdapterConfig(), SchemeConfig(), segment,
-                       seed=seed, threads=threads)
+                       seed=seed, threads=threads, device=device)
 
 
 def psi0_teacher_spec(oracle: OracleConfig, queries: int, seed: int) -> OracleSpec:
@@ -85,7 +86,8 @@ def pretrain_psi0(cfg: TrialConfig, train: Any, out: Path, roles: RoleFactory | 
     streams = psi0_streams(cfg.bank.seed)
     segment, queries = cfg.query.segment, cfg.psi0.queries
     learner = roles.learner(psi0_learner_spec(spec.obs_dim + spec.act_dim, cfg.reward, segment,
-                                              streams.seed("learner"), cfg.resources.learner_threads))
+                                              streams.seed("learner"), cfg.resources.learner_threads,
+                                              cfg.resources.device))
     oracle = roles.oracle(psi0_teacher_spec(cfg.oracle, queries, streams.seed("teacher")))
     oracle.set_thresholds(bank_episode_return(train, spec.episode_len), segment, spec.episode_len)
     loop = PreferenceLoop(learner, oracle, BankPairs(train, cfg.style_name), query_needs(PSI0_SCHEME, None, segment),

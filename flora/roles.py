@@ -144,6 +144,8 @@ class LearnerSpec:
     ``psi0_dir`` "" builds a freshly initialised ensemble (ψ0 pretraining); otherwise ψ0 is loaded
     from that checkpoint (flora format or the paper authors' folder) and frozen under the adapter.
     ``d_orig_path`` is the stored original-preference dataset, needed by the co-training scheme.
+    ``device`` is ``resources.device`` as asked (auto | cpu | cuda); the process that builds the learner resolves
+    it (:func:`flora.hardware.resolve_device`), since only it knows which GPUs it sees.
     """
 
     psi0_dir: str
@@ -157,6 +159,7 @@ class LearnerSpec:
     seed: int
     threads: int = 1
     d_orig_path: str = ""
+    device: str = "cpu"
 
 
 @dataclass(frozen=True)

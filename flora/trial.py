@@ -187,7 +187,8 @@ class TrialCoordinator:
         streams = Streams(c.seed, "trial")
         learner = self.roles.learner(LearnerSpec(
             str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
-            seed=streams.seed("learner"), threads=c.resources.learner_threads, d_orig_path=str(d_orig)))
+            seed=streams.seed("learner"), threads=c.resources.learner_threads, d_orig_path=str(d_orig),
+            device=c.resources.device))
         oracle = self.roles.oracle(OracleSpec(c.oracle, c.query.budget, streams.seed("teacher"),
                                               style_weight=c.env.style_weight))
         oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)

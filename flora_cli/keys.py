@@ -7,6 +7,7 @@ what is validated; ``--format markdown`` writes docs/config.md (a test keeps tha
 from __future__ import annotations
 
 import argparse
+import functools
 import textwrap
 from typing import Iterable
 
@@ -23,16 +24,27 @@ and as a sweep parameter (`parameters: {adapter.rank: {values: [4, 16]}}`).
 """
 
 
-def trial_docs() -> list[FieldDoc]:
+@functools.cache
+def _trial_docs() -> tuple[FieldDoc, ...]:
     from flora.config import TrialConfig
 
-    return list(field_docs(TrialConfig))
+    return tuple(field_docs(TrialConfig))
+
+
+def trial_docs() -> list[FieldDoc]:
+    return list(_trial_docs())
 
 
 def sweep_docs() -> list[FieldDoc]:
     from sweeps.spec import SpecModel
 
     return list(field_docs(SpecModel))
+
+
+def key_help(key: str, default: bool = True) -> str:
+    """A flag's help from the key it sets: ``adapter.rank: LoRA rank r (at most reward.hidden) (default 16)``."""
+    doc = next(d for d in trial_docs() if d.key == key)
+    return f"{key}: {doc.help}" + (f" (default {doc.default})" if default else "")
 
 
 def as_text(docs: Iterable[FieldDoc], width: int = 110) -> str:

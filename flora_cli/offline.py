@@ -138,81 +138,105 @@ def cmd_adapt(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    """The README's main job: the quickstart sweep on a local Ray with sqlite stores."""
+    """The README's main job: the quickstart sweep on a local Ray with sqlite stores, then its report and the
+    per-method trade-off between keeping the task and gaining the style."""
     import sweeps
 
     spec = Path(sweeps.__file__).resolve().parent / "quickstart.yaml"
     from flora_cli.main import main
 
-    return main(["sweep", "run", str(spec)] + (["--smoke"] if args.smoke else []))
+    code = main(["sweep", "run", str(spec), "--executor", args.executor] + (["--smoke"] if args.smoke else []))
+    if code != 0:
+        return code
+    name = "quickstart-smoke" if args.smoke else "quickstart"
+    code = main(["report", name, "--out", f"reports/{name}"])
+    if code == 0:
+        import optuna
 
+        from orchestration.store_layout import DEFAULT_STORAGE, STORAGE_ENV
+        from sweeps.report import tradeoff_lines
+        from sweeps.resume import make_storage, resolve_url
+
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        url = resolve_url(None, STORAGE_ENV, None, DEFAULT_STORAGE)
+        study = optuna.load_study(study_name=name, storage=make_storage(url))
+        print(f"\nTrade-off per method ({name}): medians (range) over its trials")
+        print("\n".join(f"  {line}" for line in tradeoff_lines(study)))
+        print(f"\nreport: reports/{name}/index.html")
+    return code
 
 
 def add_parsers(sub: Any) -> None:
     """``env``, ``bank``, ``pretrain``, ``reward``, ``adapt`` and ``demo``."""
+    from flora_cli.keys import key_help as k
 
     env = sub.add_parser("env", help="tasks").add_subparsers(dest="env_command", required=True)
     env.add_parser("list", help="print every task with its sizes and style names").set_defaults(func=cmd_env_list)
 
     bank = sub.add_parser("bank", help="segment banks").add_subparsers(dest="bank_command", required=True)
     bc = bank.add_parser("collect", help="roll out behaviour policies into a segment bank file")
-    bc.add_argument("--env", required=True)
-    bc.add_argument("--steps", type=int, required=True)
-    bc.add_argument("--policy", default="agents", choices=["random", "noisy", "agents"],
-                    help="agents (default): SAC snapshots + noise mixed with noisy episodes")
-    bc.add_argument("--agents", default="", help="a snapshot set directory (default: the one shipped for --env)")
-    bc.add_argument("--seed", type=int, default=0)
-    bc.add_argument("--out", required=True)
+    bc.add_argument("--env", required=True, help=k("env.name", default=False))
+    bc.add_argument("--steps", type=int, required=True, help=k("bank.steps", default=False))
+    bc.add_argument("--policy", default="agents", choices=["random", "noisy", "agents"], help=k("bank.policy"))
+    bc.add_argument("--agents", default="", help=k("bank.agents"))
+    bc.add_argument("--seed", type=int, default=0, help=k("bank.seed"))
+    bc.add_argument("--out", required=True, help="the bank file to write (.npz)")
     bc.set_defaults(func=cmd_bank_collect)
     ba = bank.add_parser("agents", help="train SAC on the original reward, saving actor snapshots for agent banks")
-    ba.add_argument("--env", required=True)
+    ba.add_argument("--env", required=True, help=k("env.name", default=False))
     ba.add_argument("--steps", type=int, required=True, help="env steps of SAC training")
     ba.add_argument("--snapshots", required=True, help="comma-separated env steps to save the actor at (0 = untrained)")
-    ba.add_argument("--seed", type=int, default=0)
-    ba.add_argument("--eval-episodes", type=int, default=10)
-    ba.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="TrialConfig override")
-    ba.add_argument("--out", required=True)
+    ba.add_argument("--seed", type=int, default=0, help="seed of the SAC run (default 0)")
+    ba.add_argument("--eval-episodes", type=int, default=10, help="episodes per snapshot evaluation (default 10)")
+    ba.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any TrialConfig field by dotted path (agent.*: the SAC run; `flora config keys`)")
+    ba.add_argument("--out", required=True, help="the snapshot set directory to write")
     ba.set_defaults(func=cmd_bank_agents)
 
     pt = sub.add_parser("pretrain", help="pretrain ψ0 on original-reward preferences: from a bank, or --online "
                                          "with PEBBLE on a live env")
     pt.add_argument("--bank", help="a segment bank (offline pretraining)")
     pt.add_argument("--online", action="store_true", help="run PEBBLE on --env instead")
-    pt.add_argument("--env", help="with --online: the task")
+    pt.add_argument("--env", help="with --online: " + k("env.name"))
     pt.add_argument("--steps", type=int, help="with --online: env steps (default psi0.online_steps)")
     pt.add_argument("--config", help="with --online: a YAML TrialConfig for agent/online settings")
     pt.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="with --online: any TrialConfig field")
-    pt.add_argument("--queries", type=int, default=500)
-    pt.add_argument("--seed", type=int, default=0)
-    pt.add_argument("--out", required=True)
+    pt.add_argument("--queries", type=int, default=500, help=k("psi0.queries"))
+    pt.add_argument("--seed", type=int, default=0, help="seed of the pretraining run (default 0)")
+    pt.add_argument("--out", required=True, help="the ψ0 checkpoint directory to write")
     pt.set_defaults(func=cmd_pretrain)
 
     rw = sub.add_parser("reward", help="reward models").add_subparsers(dest="reward_command", required=True)
     rs = rw.add_parser("score", help="ensemble-mean reward of each row (obs||action) of an .npy file")
-    rs.add_argument("--psi0", required=True)
-    rs.add_argument("--input", required=True)
-    rs.add_argument("--out", required=True)
+    rs.add_argument("--psi0", required=True, help="a flora checkpoint dir or a folder of reference reward files")
+    rs.add_argument("--input", required=True, help="an .npy array of rows obs||action (float32)")
+    rs.add_argument("--out", required=True, help="the .npy file of rewards to write")
     rs.set_defaults(func=cmd_reward_score)
 
-    ad = sub.add_parser("adapt", help="one offline adaptation trial (bank and ψ0 are built on first use and cached)")
+    ad = sub.add_parser("adapt", help="one offline adaptation trial (bank and ψ0 are built on first use and cached)",
+                        description="One offline trial. Each flag sets the TrialConfig key it names; every key is "
+                                    "listed by `flora config keys`.")
     ad.add_argument("--config", help="a YAML TrialConfig; flags and --set override it")
-    ad.add_argument("--env")
-    ad.add_argument("--style")
-    ad.add_argument("--method")
-    ad.add_argument("--adapter", help="explicit adapter (lora|full); with --scheme, any pair")
-    ad.add_argument("--scheme", help="explicit scheme (supervised|surf|cotrain)")
-    ad.add_argument("--rank", type=int)
-    ad.add_argument("--alpha", type=float)
-    ad.add_argument("--budget", type=int)
-    ad.add_argument("--seed", type=int)
-    ad.add_argument("--bank")
-    ad.add_argument("--psi0")
-    ad.add_argument("--eval-alphas", dest="eval_alphas", help="comma-separated LoRA scale multipliers, e.g. 0,0.5,1,2")
+    ad.add_argument("--env", help=k("env.name"))
+    ad.add_argument("--style", help=k("env.style"))
+    ad.add_argument("--method", help=k("method"))
+    ad.add_argument("--adapter", choices=["lora", "full"], help="adapter.kind, with --scheme any pair (method custom)")
+    ad.add_argument("--scheme", choices=["supervised", "surf", "cotrain"], help="scheme.kind, with --adapter any pair")
+    ad.add_argument("--rank", type=int, help=k("adapter.rank"))
+    ad.add_argument("--alpha", type=float, help=k("adapter.alpha"))
+    ad.add_argument("--budget", type=int, help=k("query.budget"))
+    ad.add_argument("--seed", type=int, help=k("seed"))
+    ad.add_argument("--bank", help=k("bank.path"))
+    ad.add_argument("--psi0", help=k("psi0.path"))
+    ad.add_argument("--eval-alphas", dest="eval_alphas", help=k("eval.alphas") + ", e.g. 0,0.5,1,2")
     ad.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any TrialConfig field by dotted path")
-    ad.add_argument("--executor", choices=["inline", "ray"], default="inline")
+    ad.add_argument("--executor", choices=["inline", "ray"], default="inline",
+                    help="inline (default: in this process) or ray (the trial's roles as Ray actors)")
     ad.add_argument("--json", help="write the full result here")
     ad.set_defaults(func=cmd_adapt)
 
     demo = sub.add_parser("demo", help="the quickstart sweep (README's main job)")
     demo.add_argument("--smoke", action="store_true", help="2 tiny trials")
+    demo.add_argument("--executor", choices=["ray", "inline"], default="ray",
+                      help="ray (default: a local Ray) or inline (trials one at a time in this process)")
     demo.set_defaults(func=cmd_demo)

@@ -91,5 +91,6 @@ def add_parsers(sub: Any) -> None:
     tr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="any TrialConfig field by dotted path")
     tr.add_argument("--out", help="run directory (default runs/<env>-<method>-seed<N>)")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    tr.add_argument("--executor", choices=["inline", "ray"], default="inline")
+    tr.add_argument("--executor", choices=["inline", "ray"], default="inline",
+                    help="inline (default: in this process) or ray (the trial's roles as Ray actors)")
     tr.set_defaults(func=cmd_train)

@@ -49,7 +49,7 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, Place
 
 from orchestration.actors import ProgressHubActor, RoleActor, TrialCoordinatorActor
 from orchestration.executors import ProgressFn, TrialOutcome, TrialRequest, describe_error
-from orchestration.ray_roles import COORDINATOR, LEARNER, role_resources, trial_bundles, unwrap
+from orchestration.ray_roles import COORDINATOR, LEARNER, check_devices, role_resources, trial_bundles, unwrap
 
 log = logging.getLogger(__name__)
 PG_TICK_S = 0.02  # how often a waiting poll re-checks placement groups that are not ready yet
@@ -114,7 +114,9 @@ class RayExecutor:
         try:
             from flora.config import trial_config
 
-            res = trial_config(request.config).resources
+            cfg = trial_config(request.config)
+            check_devices(cfg)
+            res = cfg.resources
         except Exception as exc:  # noqa: BLE001 - a bad config is that trial's failure, not the sweep's
             self._done.append(TrialOutcome(request.key, False, error=describe_error(exc)))
             return

@@ -33,8 +33,8 @@ import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayError, RayTaskError
 from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
-from flora.config import ResourcesConfig
-from flora.errors import FloraError
+from flora.config import ResourcesConfig, TrialConfig
+from flora.errors import ConfigError, FloraError
 from flora.roles import EnvWorker, LearnerSpec, Oracle, OracleSpec, RewardLearner, WorkerSpec, contract_members
 from orchestration.actors import RoleActor
 
@@ -55,8 +55,24 @@ def role_resources(res: ResourcesConfig) -> list[dict[str, float]]:
             out["num_gpus"] = float(gpus)
         return out
 
-    return ([opts(res.coordinator_cpus), opts(res.oracle_cpus), opts(res.learner_cpus, res.learner_gpus)]
+    return ([opts(res.coordinator_cpus, res.coordinator_gpus), opts(res.oracle_cpus),
+             opts(res.learner_cpus, res.learner_gpus)]
             + [opts(res.cpus_per_env_worker) for _ in range(res.env_workers)])
+
+
+def check_devices(cfg: TrialConfig) -> None:
+    """Refuse ``resources.device: cuda`` for a role that reserves no GPU: Ray sets CUDA_VISIBLE_DEVICES to none for
+    an actor without GPUs, so it could only fail once it started. (``auto`` computes where the role's GPUs are.)"""
+    res = cfg.resources
+    if res.device != "cuda":
+        return
+    if res.learner_gpus <= 0:
+        raise ConfigError("resources.learner_gpus", "must be > 0 with resources.device cuda on Ray (Ray shows no GPU "
+                                                    "to a role that reserves none); or use resources.device auto")
+    if cfg.mode == "online" and res.coordinator_gpus <= 0:
+        raise ConfigError("resources.coordinator_gpus", "must be > 0 with resources.device cuda for online trials on "
+                                                        "Ray (the coordinator owns the SAC agent); or use "
+                                                        "resources.device auto")
 
 
 def trial_bundles(res: ResourcesConfig) -> list[dict[str, float]]:

@@ -33,6 +33,10 @@ RUN_CAP = "flora.run_cap"  # the sweep's trial cap
 COMPLETED = "flora.completed"  # on the parent run at the end: COMPLETE trials
 
 # -------------------------------------------------------------------------------- Optuna user attributes
+# Headline results of a COMPLETE trial (means over its seeds), one user attribute each, so optuna-dashboard's
+# trial table shows forgetting next to the objective; whichever a trial reports (offline or online ones).
+HEADLINE_METRICS = ("retention", "style_gain", "pref_acc/original", "pref_acc/target", "epic/original", "epic/psi0",
+                    "eval/original_return", "eval/style_return", "eval/success_rate")
 CONFIG_KEY = "flora.config_key"  # what the trial computes (sweeps.space.effective_key)
 WITHDRAWN = "flora.withdrawn"  # a duplicate grid point the controller withdrew
 FAIL_KIND = "flora.fail"  # interrupted | failed | final (sweeps.recovery)
@@ -40,3 +44,22 @@ INTERRUPTS = "flora.interrupts"  # how often the trial's grid point was interrup
 OWNER = "flora.owner"  # the controller that runs the trial
 HEARTBEAT = "flora.heartbeat"  # that controller's last sign of life
 SPEC_SHA_HISTORY = "flora.spec_sha_history"  # every spec hash the study has run under
+
+
+# ------------------------------------------------------------------------------------------ study names
+def study_name(sweep: str) -> str:
+    """The study a command argument names: a spec file (``*.yaml``/``*.yml``, or any existing file) names the study
+    of its ``name:`` key, or of its file stem when it has none (as W&B specs may); anything else is the name."""
+    from pathlib import Path
+
+    from flora.errors import ConfigError
+    from flora.safe_yaml import read_mapping
+
+    path = Path(sweep)
+    if not (path.suffix in (".yaml", ".yml") or path.is_file()):
+        return sweep
+    data = read_mapping(path, "spec")
+    name = data.get("name", path.stem)
+    if not isinstance(name, str) or not name:
+        raise ConfigError("name", f"{path} names its study {name!r}; a study name is a non-empty string")
+    return name

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any, Iterator, Mapping
 
 from orchestration.locks import first_contact
 from orchestration import store_layout as layout
+from orchestration.provenance import provenance_tags
 
 if TYPE_CHECKING:
     from concurrent.futures import ThreadPoolExecutor
@@ -278,13 +279,13 @@ class Tracker:
                 run_id = self._oldest_parent(experiment_id, study_name)
             if run_id is None:
                 mine = self.client.create_run(experiment_id, run_name=f"sweep:{study_name}",
-                                              tags={layout.KIND: "sweep", **tags}).info.run_id
+                                              tags={**provenance_tags(), layout.KIND: "sweep", **tags}).info.run_id
                 run_id = self._oldest_parent(experiment_id, study_name) or mine
                 if run_id != mine:
                     self.client.delete_run(mine)
                 return run_id
             self.client.update_run(run_id, status="RUNNING")
-            self.client.log_batch(run_id, tags=_tags(tags))
+            self.client.log_batch(run_id, tags=_tags({**provenance_tags(), **tags}))  # this run's code and packages
             return run_id
 
     def _oldest_parent(self, experiment_id: str, study_name: str) -> str | None:
@@ -301,7 +302,8 @@ class Tracker:
         from mlflow.entities import Param
 
         with self.timed():
-            run = self.client.create_run(experiment_id, run_name=name, tags={PARENT_TAG: parent_id, **tags})
+            run = self.client.create_run(experiment_id, run_name=name,
+                                         tags={**provenance_tags(), PARENT_TAG: parent_id, **tags})
         rid = run.info.run_id
         items = [Param(k, _param_value(v)) for k, v in params.items()]
         for i in range(0, len(items), MAX_PARAMS_PER_BATCH):

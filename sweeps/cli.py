@@ -35,7 +35,11 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                          epilog="exit status: 0 done, 1 stopped on failures, 2 bad input, 3 ended with grid points "
                                 "missing (their retries used up), 130 interrupted")
     run.add_argument("spec", help="sweep YAML (see sweeps/quickstart.yaml)")
-    run.add_argument("--inline", action="store_true", help="run trials in this process, without Ray")
+    run.add_argument("--executor", choices=("ray", "inline"), default="ray",
+                     help="where trials run: ray (default; a local Ray starts unless RAY_ADDRESS names a cluster) or "
+                          "inline (one at a time in this process, without Ray)")
+    run.add_argument("--inline", dest="executor", action="store_const", const="inline",
+                     help="the same as --executor inline")
     run.add_argument("--max-concurrency", type=int, default=None, metavar="N", help="trial runs in flight (Ray)")
     run.add_argument("--storage", default=None, metavar="URL",
                      help=f"Optuna storage (overrides ${STORAGE_ENV} and the spec; default sqlite:///.flora/optuna.db)")
@@ -48,12 +52,12 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_sweep_run)
 
     status = sub.add_parser("status", help="trial counts and best trials of a sweep")
-    status.add_argument("name", help="sweep (study) name")
+    status.add_argument("name", help="sweep (study) name, or its spec file")
     status.add_argument("--storage", default=None, metavar="URL", help=f"Optuna storage (default ${STORAGE_ENV})")
     status.set_defaults(func=cmd_sweep_status)
 
     pareto = sub.add_parser("pareto", help="the Pareto set (or best trials) of a sweep")
-    pareto.add_argument("name", help="sweep (study) name")
+    pareto.add_argument("name", help="sweep (study) name, or its spec file")
     pareto.add_argument("--csv", action="store_true", help="print CSV instead of a table")
     pareto.add_argument("--storage", default=None, metavar="URL", help=f"Optuna storage (default ${STORAGE_ENV})")
     pareto.set_defaults(func=cmd_sweep_pareto)
@@ -71,7 +75,7 @@ def _executor(args, max_concurrency: int):
     make = getattr(args, "make_executor", None)
     if make is not None:
         return make(max_concurrency)
-    if args.inline:
+    if args.executor == "inline":
         return InlineExecutor()
     try:
         from orchestration.ray_executor import RayExecutor
@@ -109,7 +113,7 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     from sweeps.controller import SweepAborted, SweepController
     from sweeps.report import format_summary
 
-    concurrency = 1 if args.inline else (args.max_concurrency or sweep.max_concurrency)
+    concurrency = 1 if args.executor == "inline" else (args.max_concurrency or sweep.max_concurrency)
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM -> the same clean stop as Ctrl-C
     executor = controller = None
@@ -136,12 +140,16 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
 
 
 def _load(name: str, storage_arg: str | None):
-    """The study ``name`` from storage, or a FloraError that lists the studies there."""
+    """The study ``name`` (or that of the spec file ``name``) from storage, or a FloraError that lists the studies
+    there."""
     import optuna
+
+    from orchestration.store_layout import study_name
 
     from sweeps.preflight import check_storage
     from sweeps.resume import DEFAULT_STORAGE, absolute_sqlite, make_storage, resolve_url
 
+    name = study_name(name)
     url = resolve_url(storage_arg, STORAGE_ENV, None, DEFAULT_STORAGE)
     if url.startswith("sqlite:///") and not Path(url[len("sqlite:///"):]).exists():
         raise FloraError(f"--storage: no Optuna database at {url}")

@@ -240,8 +240,8 @@ class SweepController:
             return
         seeds = [c.seed for c in configs]
         retry_of = trial.user_attrs.get("retry_of")
-        flat = flatten(to_dict(configs[0]))
-        flat["seed"] = ",".join(str(x) for x in seeds)
+        flat = {k: v for k, v in flatten(to_dict(configs[0])).items() if k not in configs[0].unread_fields()}
+        flat["seed"] = ",".join(str(x) for x in seeds)  # exactly the params the trial reads, its replicate seeds
         tags = trial_tags(trial.number, s.name, configs[0], seeds, retry_of)
         if source is not None:
             tags[layout.REUSED_FROM] = str(source.number)
@@ -381,6 +381,9 @@ class SweepController:
             return
         live.sink.log(finals, int(finals.get("final/labels_used", 0)))
         self._finals[live.trial.number] = finals
+        for name in layout.HEADLINE_METRICS:  # before tell: a finished trial's attributes are frozen
+            if math.isfinite(finals.get(f"final/{name}", math.nan)):
+                self._timed("storage", live.trial.set_user_attr, name, finals[f"final/{name}"])
         dial = dial_series(results)
         for at in sorted(dial):
             live.sink.log(dial[at], at)

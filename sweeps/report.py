@@ -150,6 +150,32 @@ def best_rows(study, metric_names: list[str], top: int = 10) -> list[dict]:
     return rows
 
 
+def tradeoff_lines(study) -> list[str]:
+    """Per method: chance-normalised retention of the original task against the style gain (docs/metrics.md),
+    medians and ranges over the study's COMPLETE trials (reused grid points counted once), from the headline
+    user attributes the controller stores."""
+    import statistics
+
+    from optuna.trial import TrialState
+
+    by: dict[str, list] = {}
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        if layout.REUSED_FROM not in t.user_attrs and "retention" in t.user_attrs and "style_gain" in t.user_attrs:
+            by.setdefault(str(t.params.get("method", "all")), []).append(t)
+    if not by:
+        return ["no COMPLETE trial has both retention and style_gain (retention is undefined where ψ0 is at chance)"]
+
+    def cell(values: list[float]) -> str:
+        return f"{statistics.median(values):+.3f} ({min(values):+.3f} .. {max(values):+.3f})"
+
+    width = max(len(m) for m in by)
+    out = [f"{'method':<{width}}  trials  retention (1 = ψ0's task kept, 0 = chance)  style gain (0 = none, 1 = all)"]
+    for method, trials in sorted(by.items()):
+        out.append(f"{method:<{width}}  {len(trials):>6}  {cell([t.user_attrs['retention'] for t in trials]):<43}  "
+                   f"{cell([t.user_attrs['style_gain'] for t in trials])}")
+    return out
+
+
 def rows_to_csv(rows: list[dict], metric_names: list[str]) -> str:
     import csv
     import io
@@ -220,9 +246,10 @@ def format_table(rows: list[dict], metric_names: list[str]) -> str:
     return "\n".join(lines)
 
 
-def dashboard_commands(storage_url: str, tracking_uri: str) -> str:
-    """The exact commands to browse this sweep."""
-    lines = [f"  mlflow ui --backend-store-uri {tracking_uri}"]
+def dashboard_commands(storage_url: str, tracking_uri: str, study: str = "") -> str:
+    """The exact commands to browse this sweep (and, given its study name, to write its report)."""
+    lines = [f"  flora report {study} --out reports/{study} --tracking-uri {tracking_uri} --storage {storage_url}"]
+    lines = (lines if study else []) + [f"  mlflow ui --backend-store-uri {tracking_uri}"]
     if storage_url.startswith("journal://"):
         lines.append(f"  optuna-dashboard {storage_url[len('journal://'):]}")
     else:
@@ -266,5 +293,5 @@ def format_summary(result, directions: list[str], metric_names: list[str]) -> st
         lines.append(f"Best trials by {goals}:")
     lines.append(format_table(result.best, metric_names))
     lines.append("Browse the results:")
-    lines.append(dashboard_commands(result.storage, result.tracking_uri))
+    lines.append(dashboard_commands(result.storage, result.tracking_uri, result.study_name))
     return "\n".join(lines)

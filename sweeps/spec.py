@@ -39,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, Validat
 
 from flora.errors import ConfigError
 from flora.validation import dotted, error_message
+from orchestration.store_layout import study_name
 from sweeps.limits import SEED_MAX, check_size, replicate_seeds
 from sweeps.space import Dimension, SpecError, grid_size, parse_space, resolve, searched
 
@@ -51,6 +52,27 @@ OFFLINE_METRICS = ("pref_acc/original", "pref_acc/target", "epic/original", "epi
 # Online trials also score the learned reward on the task bank's held-out set at every evaluation (reward/*).
 ONLINE_METRICS = ("eval/original_return", "eval/style_return", "eval/success_rate", "eval/learned_return",
                   *(f"reward/{k}" for k in OFFLINE_METRICS[:10]), "trainable_params", "labels_used", "wall_s")
+# What trials log per feedback round (the learner's scheme metrics; online also every evaluation and episode):
+# what early_terminate.metric may name. Checked against real trials by tests/unit/test_trial.py.
+OFFLINE_ROUND_METRICS = ("reward/loss", "reward/train_acc", "reward/steps", "reward/epochs", "reward/labels",
+                         "reward/new_labels", "pref/labels_used", "surf/iterations", "surf/unlabelled",
+                         "surf/pseudo_frac", "surf/pseudo_loss", "cotrain/orig_loss", "cotrain/orig_acc")
+ONLINE_ROUND_METRICS = (*ONLINE_METRICS[:-3], *OFFLINE_ROUND_METRICS, "train/original_return", "train/style_return",
+                        "train/episode", "sac/critic_loss", "sac/actor_loss", "sac/alpha", "sac/entropy", "sac/q")
+# W&B sweep keys that Optuna has no counterpart for under that name: each is refused with what to use instead
+# (W&B sweep configuration reference: docs.wandb.ai/guides/sweeps/sweep-config-keys).
+_TRIALS_ARE_FLORAS = ("flora runs the trials itself (flora adapt for mode offline, flora train for online, on the "
+                      "spec's base); remove it")
+_RUNS_GO_TO_MLFLOW = ("trials are MLflow runs in the experiment flora/<env>/<name>; say where with tracking_uri (or "
+                      "MLFLOW_TRACKING_URI) and remove it")
+WANDB_KEYS = {
+    "program": _TRIALS_ARE_FLORAS, "command": _TRIALS_ARE_FLORAS,
+    "project": _RUNS_GO_TO_MLFLOW, "entity": _RUNS_GO_TO_MLFLOW,
+    "metric.target": "a sweep ends at run_cap; there is no stop-at-target value: remove target",
+    "early_terminate.s": "Optuna's HyperbandPruner derives its brackets from min_iter, max_iter and eta: remove s",
+    "early_terminate.strict": "Optuna's pruners have no strict mode; remove it (a larger eta prunes harder)",
+}
+WANDB_METHODS = {"bayes": "W&B's bayes is a Gaussian-process search: use method: gp (Optuna's GPSampler) or tpe"}
 # Keys left out of the spec hash: changing them does not change what a trial computes, so a resumed
 # sweep may raise run_cap, move storage or change concurrency without --force.
 UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage", "tracking_uri")
@@ -97,7 +119,7 @@ class EarlyTerminateModel(_Strict):
 
 class SpecModel(_Strict):
     name: StrictStr = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._+-]{0,99}$", description=(
-        "the Optuna study name; MLflow experiment flora/<env>/<name>"))
+        "the Optuna study name; MLflow experiment flora/<env>/<name>; default (in a file): the file's stem"))
     description: StrictStr = Field("", description="free text, shown in reports")
     mode: Literal["offline", "online"] = Field("offline", description=(
         "offline (flora adapt on a bank) | online (flora train: SAC + PEBBLE + Algorithm 1)"))
@@ -199,6 +221,8 @@ def load_spec(path: str | Path, sets: Mapping[str, Any] | None = None) -> Sweep:
         data = load_file(p, "spec")
     except ConfigError as exc:
         raise SpecError(exc.key, str(exc).removeprefix(f"{exc.key}: ")) from None
+    if isinstance(data, Mapping) and "name" not in data:
+        data = {"name": study_name(str(p)), **data}  # as in W&B, a spec need not name itself (the file's stem)
     if sets:
         from flora.config import apply_overrides
 
@@ -251,10 +275,30 @@ def expand_env(value: str | None, key: str) -> str | None:
     return _ENV.sub(sub, value) or None
 
 
+def _refuse_wandb_habits(data: Mapping) -> None:
+    """W&B-shaped keys flora does not take, each named with its equivalent (before the schema calls it unknown)."""
+    sections = {"": data, **{k: data[k] for k in ("metric", "early_terminate") if isinstance(data.get(k), Mapping)}}
+    for where, section in sections.items():
+        for key in section:
+            path = f"{where}.{key}" if where else str(key)
+            if path in WANDB_KEYS:
+                raise SpecError(path, WANDB_KEYS[path])
+    if isinstance(data.get("method"), str) and data["method"] in WANDB_METHODS:
+        raise SpecError("method", WANDB_METHODS[data["method"]])
+    if isinstance(data.get("parameters"), Mapping):
+        from sweeps.space import flatten_parameters
+
+        for _name, (path, definition) in flatten_parameters(data["parameters"]).items():
+            if isinstance(definition, Mapping) and "probabilities" in definition:
+                raise SpecError(f"{path}.probabilities", "Optuna samples categorical values uniformly and has no "
+                                                         "weighted choice: remove probabilities")
+
+
 def parse_spec(data: Any) -> Sweep:
     """Validate a spec dict (parsed YAML). Raises SpecError naming the key path."""
     if not isinstance(data, Mapping):
         raise SpecError("", f"a sweep spec is a mapping at the top level, got {type(data).__name__}")
+    _refuse_wandb_habits(data)
     try:
         m = SpecModel.model_validate(data)
     except ValidationError as exc:
@@ -275,6 +319,12 @@ def parse_spec(data: Any) -> Sweep:
         if name in [n for n, _ in objectives]:
             raise SpecError(f"{path}.name", f"{name!r} is listed twice")
         objectives.append((name, x.goal))
+    et = m.early_terminate
+    if et is not None and et.metric is not None:
+        per_round = OFFLINE_ROUND_METRICS if m.mode == "offline" else ONLINE_ROUND_METRICS
+        if et.metric.removeprefix("final/") not in per_round + known:
+            raise SpecError("early_terminate.metric", f"{et.metric!r} is not a metric {m.mode} trials log; per round "
+                                                      f"they log {list(per_round)}")
     if m.early_terminate is not None and len(objectives) > 1:
         raise SpecError("early_terminate", "pruning is single-objective only (Optuna's Trial.report raises for "
                                            "multi-objective studies); remove it or use one metric")

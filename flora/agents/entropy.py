@@ -26,6 +26,9 @@ first: only the spread enters the products, the group ranking can then err only 
 whose minima lie within that rounding of each other, and the spare groups absorb such near-ties.
 Pass 2 makes the returned distances exact to float32 rounding. ``bench/agent.py --only b`` measures
 speed against the reference and accuracy against a float64 brute force on every task's observations.
+
+The search runs on the device of ``buffer`` (the replay buffer's, a GPU when the agent has one): every index and
+scratch tensor is made there, so a query batch costs no host-device copy.
 """
 
 from __future__ import annotations
@@ -36,14 +39,15 @@ _BLOCK = 256  # queries per tile
 _GROUP = 16  # buffer rows per candidate group
 
 
-def _group_rows(body: int, chunk: int, group: int) -> torch.Tensor:
+def _group_rows(body: int, chunk: int, group: int, device: torch.device | None = None) -> torch.Tensor:
     """(body // group, group) buffer rows of each group: in a chunk of w rows, group q holds rows
     q, q + w/group, q + 2 w/group, ... (a strided split keeps the ``amin`` over a contiguous axis)."""
-    rows = torch.empty(body // group, group, dtype=torch.int64)
+    rows = torch.empty(body // group, group, dtype=torch.int64, device=device)
     for s in range(0, body, chunk):
         stride = min(chunk, body - s) // group
         o = s // group
-        rows[o:o + stride] = s + torch.arange(stride)[:, None] + stride * torch.arange(group)[None, :]
+        rows[o:o + stride] = (s + torch.arange(stride, device=device)[:, None]
+                              + stride * torch.arange(group, device=device)[None, :])
     return rows
 
 
@@ -63,24 +67,25 @@ def knn_distance(x: torch.Tensor, buffer: torch.Tensor, k: int = 5, chunk: int =
         raise ValueError(f"need at least {k + 1} buffer rows for k={k}, got {n}")
     if chunk < 1 or spare < 0:
         raise ValueError(f"chunk must be >= 1 and spare >= 0, got {chunk} and {spare}")
-    x = x.float()
+    dev = buffer.device
+    x = x.float().to(dev)
     g = _GROUP
     chunk = max(g, chunk // g * g)
     m = k + 1 + spare  # groups kept per query
     body = n // g * g  # the last n - body (< g) rows join every query's candidates
-    rows = _group_rows(body, chunk, g) if body // g > m else None  # None: few rows, all are candidates
+    rows = _group_rows(body, chunk, g, dev) if body // g > m else None  # None: few rows, all are candidates
     centre = x.mean(0)  # the queries are buffer rows: their mean is a cheap estimate of the data's centre
-    out = torch.empty(x.shape[0])
-    tile = torch.empty(min(x.shape[0], _BLOCK) * min(chunk, body)) if rows is not None else None
+    out = torch.empty(x.shape[0], device=dev)
+    tile = torch.empty(min(x.shape[0], _BLOCK) * min(chunk, body), device=dev) if rows is not None else None
     for q0 in range(0, x.shape[0], _BLOCK):
         xq = x[q0:q0 + _BLOCK]
         b = xq.shape[0]
         if rows is None:
-            idx = torch.arange(n).expand(b, n)
+            idx = torch.arange(n, device=dev).expand(b, n)
         else:
             assert tile is not None  # allocated whenever rows is
             xc = xq - centre
-            mins = torch.empty(b, body // g)
+            mins = torch.empty(b, body // g, device=dev)
             for s in range(0, body, chunk):
                 y = buffer[s:min(s + chunk, body)].float() - centre
                 w = y.shape[0]
@@ -90,7 +95,7 @@ def knn_distance(x: torch.Tensor, buffer: torch.Tensor, k: int = 5, chunk: int =
             best = torch.topk(mins, m, dim=1, largest=False, sorted=False).indices  # (b, m) groups
             idx = rows.index_select(0, best.reshape(-1)).view(b, m * g)
             if body < n:
-                idx = torch.cat([idx, torch.arange(body, n).expand(b, n - body)], 1)
+                idx = torch.cat([idx, torch.arange(body, n, device=dev).expand(b, n - body)], 1)
         cand = buffer.index_select(0, idx.reshape(-1)).view(b, idx.shape[1], -1).float()
         d2 = (cand - xq[:, None, :]).pow_(2).sum(-1)  # direct differences: no cancellation
         out[q0:q0 + b] = d2.kthvalue(k + 1, dim=1).values
@@ -114,7 +119,9 @@ class RunningMeanStd:
         self.mean, self.var, self.count = 0.0, 1.0, float(epsilon)
 
     def update(self, x: torch.Tensor) -> None:
-        b_mean, b_var, b_n = float(x.mean()), float(x.var(unbiased=False)), float(x.numel())
+        # both moments in one device-to-host copy (x is on the buffer's device)
+        b_mean, b_var = torch.stack([x.mean(), x.var(unbiased=False)]).tolist()
+        b_n = float(x.numel())
         delta = b_mean - self.mean
         tot = self.count + b_n
         self.mean += delta * b_n / tot

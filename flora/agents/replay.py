@@ -13,12 +13,22 @@ instead of the reference's three single-row forward passes per env step; ``relab
 every row after each reward update, including after the buffer wraps (the reference's
 ``relabel_with_predictor`` relabels only ``[0, idx)``).
 
-Shapes: N = capacity, D_o / D_a = observation / action sizes. All storage is float32 torch on CPU.
+Shapes: N = capacity, D_o / D_a = observation / action sizes. Storage is float32 torch (bool / int64 for the
+episode bookkeeping).
+
+Devices (``device``): on the CPU, the default, every column is its own host tensor, exactly as before devices
+existed. On a GPU the five columns an update reads (obs, act, next_obs, not_done, reward) are views of one packed
+(N, 2 D_o + D_a + 2) device tensor: appending a step is one host-to-device copy of its row and a batch is one
+gather. The columns only the oracle, queries and banks read (original, styles, success, episode, t) stay on the
+host on every device: no update touches them, and the episode scans of every feedback round would otherwise copy
+them back. Batch indices are drawn on the host from the caller's CPU Generator on every device, so the batch
+stream does not depend on it. Everything that leaves the buffer (query segments, trajectories, reward inputs,
+``state_dict``) is on the host.
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 import torch
@@ -40,21 +50,37 @@ class ReplayBatch(NamedTuple):
 
 class ReplayBuffer:
     """Args: capacity N, obs_dim, act_dim; ``styles`` every style name of the task (S columns) and ``style``
-    the one the oracle scores. Attributes: ``size`` rows stored, ``ready`` rows with rewards."""
+    the one the oracle scores; ``device`` where the update columns live; ``packed`` their layout (None: packed
+    off the CPU, per column on it; True on the CPU runs the GPU layout there, for tests without a GPU).
+    Attributes: ``size`` rows stored, ``ready`` rows with rewards."""
 
     FIELDS = ("obs", "act", "next_obs", "reward", "not_done", "original", "styles", "success")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int, styles: tuple[str, ...] = ("style",),
-                 style: str | None = None):
+                 style: str | None = None, device: torch.device | str = "cpu", packed: bool | None = None):
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity}")
         self.capacity, self.obs_dim, self.act_dim = int(capacity), int(obs_dim), int(act_dim)
+        self.device = torch.device(device)
         n = self.capacity
-        self.obs = torch.zeros(n, obs_dim)
-        self.act = torch.zeros(n, act_dim)
-        self.next_obs = torch.zeros(n, obs_dim)
-        self.reward = torch.zeros(n)
-        self.not_done = torch.zeros(n)
+        # packed row: obs | act | next_obs | not_done | reward (last, so an unlabelled step's copy can skip it)
+        self._width = 2 * self.obs_dim + self.act_dim + 2
+        self._packed: torch.Tensor | None = None  # None: the CPU layout, one tensor per column
+        packed = self.device.type != "cpu" if packed is None else bool(packed)
+        if not packed and self.device.type != "cpu":
+            raise ValueError(f"the per-column layout is the CPU's; a buffer on {self.device} is packed")
+        if not packed:
+            self.obs = torch.zeros(n, obs_dim)
+            self.act = torch.zeros(n, act_dim)
+            self.next_obs = torch.zeros(n, obs_dim)
+            self.reward = torch.zeros(n)
+            self.not_done = torch.zeros(n)
+        else:
+            self._packed = torch.zeros(n, self._width, device=self.device)
+            o, a = self.obs_dim, self.act_dim
+            self.obs, self.act = self._packed[:, :o], self._packed[:, o:o + a]
+            self.next_obs = self._packed[:, o + a:2 * o + a]
+            self.not_done, self.reward = self._packed[:, 2 * o + a], self._packed[:, 2 * o + a + 1]
         self.original = torch.zeros(n)
         self.style_names = tuple(styles)
         self.style_col = self.style_names.index(style) if style else 0
@@ -86,10 +112,13 @@ class ReplayBuffer:
         until :meth:`set_rewards` (learned rewards). ``episode_end``: the episode ends with this step
         (terminated or truncated), which makes it complete for :meth:`query_episodes`."""
         i = self.total % self.capacity
-        self.obs[i] = torch.from_numpy(np.asarray(obs, np.float32))
-        self.act[i] = torch.from_numpy(np.asarray(act, np.float32))
-        self.next_obs[i] = torch.from_numpy(np.asarray(next_obs, np.float32))
-        self.not_done[i] = 0.0 if terminated else 1.0
+        if self._packed is None:
+            self.obs[i] = torch.from_numpy(np.asarray(obs, np.float32))
+            self.act[i] = torch.from_numpy(np.asarray(act, np.float32))
+            self.next_obs[i] = torch.from_numpy(np.asarray(next_obs, np.float32))
+            self.not_done[i] = 0.0 if terminated else 1.0
+        else:
+            self._add_packed(i, obs, act, next_obs, terminated, reward)
         self.original[i] = float(original)
         self.styles[i] = torch.as_tensor(styles, dtype=torch.float32)
         self.success[i] = bool(success)
@@ -101,8 +130,41 @@ class ReplayBuffer:
         if reward is not None:
             if self.labelled != self.total - 1:
                 raise RuntimeError("mixing labelled and unlabelled adds")
-            self.reward[i] = float(reward)
+            if self._packed is None:  # the packed row already holds it
+                self.reward[i] = float(reward)
             self.labelled = self.total
+
+    def _add_packed(self, i: int, obs, act, next_obs, terminated: bool, reward: float | None) -> None:
+        """Row ``i`` of the device storage in one host-to-device copy of the transition."""
+        row = np.concatenate([np.asarray(obs, np.float32).ravel(), np.asarray(act, np.float32).ravel(),
+                              np.asarray(next_obs, np.float32).ravel(),
+                              np.array([0.0 if terminated else 1.0, 0.0 if reward is None else reward], np.float32)])
+        if row.size != self._width:  # the per-column copies of the CPU layout catch this by shape
+            raise ValueError(f"a transition of {row.size} values, expected {self._width} "
+                             f"(obs {self.obs_dim}, act {self.act_dim}, next_obs {self.obs_dim}, not_done, reward)")
+        w = self._width if reward is not None else self._width - 1  # unlabelled: leave the reward column alone
+        assert self._packed is not None  # only called for the packed layout
+        self._packed[i, :w] = torch.from_numpy(row[:w])
+
+    def _dev(self, t: torch.Tensor) -> torch.Tensor:
+        """A host tensor (indices, rewards) moved to the update columns' device; on the CPU the tensor itself."""
+        return t if self._packed is None else t.to(self.device)
+
+    def _reward_inputs(self, rows: torch.Tensor | slice) -> np.ndarray:
+        """(n, D_o + D_a) host float32 reward inputs of storage ``rows`` (device indices or a slice)."""
+        if self._packed is None:
+            return torch.cat([self.obs[rows], self.act[rows]], 1).numpy()
+        return self._packed[rows, :self.obs_dim + self.act_dim].cpu().numpy()  # obs | act are adjacent
+
+    def _batch(self, idx: torch.Tensor, with_reward: bool) -> ReplayBatch:
+        """The update columns at host storage indices ``idx``, on the storage device."""
+        if self._packed is None:
+            return ReplayBatch(self.obs[idx], self.act[idx], self.reward[idx] if with_reward else None,
+                               self.next_obs[idx], self.not_done[idx])
+        b = self._packed[idx.to(self.device)]  # one gather for every column; the indices are the only copy
+        o, a = self.obs_dim, self.act_dim
+        return ReplayBatch(b[:, :o], b[:, o:o + a], b[:, 2 * o + a + 1] if with_reward else None,
+                           b[:, o + a:2 * o + a], b[:, 2 * o + a])
 
     # ------------------------------------------------------------------ rewards
     def _rows(self, first: int, last: int) -> np.ndarray:
@@ -112,14 +174,15 @@ class ReplayBuffer:
     def pending_inputs(self) -> np.ndarray:
         """(P, D_o + D_a) reward inputs of the rows written but not yet labelled."""
         idx = torch.from_numpy(self._rows(max(self.labelled, self.total - self.size), self.total))
-        return torch.cat([self.obs[idx], self.act[idx]], 1).numpy()
+        return self._reward_inputs(self._dev(idx))
 
     def set_rewards(self, rewards: np.ndarray) -> None:
         """Label the pending rows (in :meth:`pending_inputs` order)."""
         first = max(self.labelled, self.total - self.size)
         if len(rewards) != self.total - first:
             raise ValueError(f"expected {self.total - first} rewards, got {len(rewards)}")
-        self.reward[torch.from_numpy(self._rows(first, self.total))] = torch.from_numpy(np.array(rewards, np.float32))
+        self.reward[self._dev(torch.from_numpy(self._rows(first, self.total)))] = \
+            self._dev(torch.from_numpy(np.array(rewards, np.float32)))
         self.labelled = self.total
 
     def relabel(self, reward_fn: Callable[[np.ndarray], np.ndarray], chunk: int = 8192) -> int:
@@ -127,9 +190,9 @@ class ReplayBuffer:
         n = self.size
         for s in range(0, n, chunk):
             e = min(n, s + chunk)
-            x = torch.cat([self.obs[s:e], self.act[s:e]], 1).numpy()
+            x = self._reward_inputs(slice(s, e))
             # a copy: rewards that crossed from a Ray actor arrive as read-only arrays
-            self.reward[s:e] = torch.from_numpy(np.array(reward_fn(x), dtype=np.float32))
+            self.reward[s:e] = self._dev(torch.from_numpy(np.array(reward_fn(x), dtype=np.float32)))
         self.labelled = self.total
         return n
 
@@ -142,13 +205,13 @@ class ReplayBuffer:
         idx = torch.randint(0, n, (batch,), generator=gen)
         if self.total > self.capacity:
             idx = (idx + (self.total - self.size)) % self.capacity
-        return ReplayBatch(self.obs[idx], self.act[idx], self.reward[idx], self.next_obs[idx], self.not_done[idx])
+        return self._batch(idx, with_reward=True)
 
     def sample_any(self, batch: int, gen: torch.Generator) -> ReplayBatch:
         """A uniform batch of *stored* rows, labelled or not, without rewards: PEBBLE's unsupervised phase
         computes its own (state entropy) for them."""
         idx = torch.randint(0, self.size, (batch,), generator=gen)
-        return ReplayBatch(self.obs[idx], self.act[idx], None, self.next_obs[idx], self.not_done[idx])
+        return self._batch(idx, with_reward=False)
 
     # ------------------------------------------------------------------ preference queries
     def episodes(self) -> list[tuple[int, int, int]]:
@@ -205,7 +268,8 @@ class ReplayBuffer:
             start = np.array([rng.integers(0, eps[k][2] - length + 1) for k in pick], np.int64)
             rows = (first[:, None] + start[:, None] + np.arange(length)[None, :]) % self.capacity
             r = torch.from_numpy(rows)
-            halves.append(SegmentBatch(self.obs[r].numpy(), self.act[r].numpy(), self.original[r].numpy(),
+            rd = self._dev(r)
+            halves.append(SegmentBatch(self.obs[rd].cpu().numpy(), self.act[rd].cpu().numpy(), self.original[r].numpy(),
                                        self.styles[r, self.style_col].numpy(), ids, start))
         return PairBatch(*halves)
 
@@ -221,7 +285,9 @@ class ReplayBuffer:
             if n < full:
                 continue
             r = torch.from_numpy(self._rows(first, first + n))
-            out.append(Trajectory(self.obs[r].numpy(), self.next_obs[r].numpy(), self.act[r].numpy(),
+            rd = self._dev(r)
+            out.append(Trajectory(self.obs[rd].cpu().numpy(), self.next_obs[rd].cpu().numpy(),
+                                  self.act[rd].cpu().numpy(),
                                   self.original[r].numpy(),
                                   {name: self.styles[r, j].numpy() for j, name in enumerate(self.style_names)},
                                   self.success[r].numpy()))
@@ -229,15 +295,23 @@ class ReplayBuffer:
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
+        """Host tensors on every device (checkpoints store them as they are)."""
         n = self.size
-        out = {f: getattr(self, f)[:n].clone() for f in self.FIELDS + ("episode", "t")}
+        out: dict[str, Any] = {f: self._host(getattr(self, f)[:n]) for f in self.FIELDS + ("episode", "t")}
         out.update(total=self.total, labelled=self.labelled, closed=self.closed)
         return out
 
     def load_state_dict(self, state: dict) -> None:
         n = state["obs"].shape[0]
         for f in self.FIELDS + ("episode", "t"):
-            getattr(self, f)[:n] = state[f]
+            col = getattr(self, f)
+            # a checkpoint's state is on the host: the update columns go back to the device
+            col[:n] = state[f] if col.device.type == "cpu" else torch.as_tensor(state[f]).to(col.device)
         self.total, self.labelled = int(state["total"]), int(state["labelled"])
         # checkpoints are taken at episode boundaries, so a state without the counter ended its last episode
         self.closed = int(state.get("closed", self.total))
+
+    @staticmethod
+    def _host(t: torch.Tensor) -> torch.Tensor:
+        """A host copy of ``t`` (a device column's view is strided: the copy is made contiguous)."""
+        return (t.clone() if t.device.type == "cpu" else t.cpu()).contiguous()

@@ -10,6 +10,12 @@ The contract the online trial relies on (:class:`SAC`):
 * ``reset_critic()`` fresh Q, target and optimiser; actor and α kept (PEBBLE, after the first reward fit).
 * ``state_dict()/load_state_dict()`` everything needed to resume, optimisers and RNG included.
 
+Devices (``device``, resolved by the caller with :func:`flora.hardware.resolve_device`): networks, targets, log α
+and optimiser state live there, and so must the batches. The weights are always *initialised* on the CPU from the
+CPU Generator and then moved, so an agent starts from the same weights on every device. On the CPU the Generator
+also draws the sampling noise, exactly as before devices existed; on a GPU the noise comes from a CUDA Generator
+(seeded from ``seed``) so that no update waits on a host-to-device copy of it.
+
 Why it is faster than a textbook implementation (measured in ``bench/agent.py``):
 * the twin critics are one batched MLP (weights (2, in, out), ``torch.baddbmm``): one kernel per
   layer for both Qs instead of two;
@@ -33,7 +39,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from flora.config import AgentConfig
-from flora.hardware import use_bf16
+from flora.hardware import autocast, bf16_on
 from flora.agents.replay import ReplayBatch
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # reference sac.yaml; tanh-squashed into the range
@@ -97,7 +103,7 @@ class BatchedMLP(nn.Module):
             else:
                 # The output layer always runs in fp32: Q-values of ~100 in bf16 would carry ~0.4 of
                 # rounding noise, the size of a per-step reward, into every TD target.
-                with torch.autocast("cpu", enabled=False):
+                with torch.autocast(x.device.type, enabled=False):
                     x = torch.baddbmm(b, x.float(), w)
         return x
 
@@ -105,15 +111,21 @@ class BatchedMLP(nn.Module):
 class SAC:
     """Tanh-Gaussian actor, twin critics, learnable temperature with target entropy −|A| (reference SAC)."""
 
-    def __init__(self, params: SACParams, seed: int, threads: int | None = None):
+    def __init__(self, params: SACParams, seed: int, threads: int | None = None,
+                 device: torch.device | str = "cpu"):
         if threads is not None:
             torch.set_num_threads(int(threads))
         self.p = params
-        self.bf16 = use_bf16(params.bf16)  # only where the CPU multiplies bf16 in hardware (flora.hardware)
-        self.gen = torch.Generator().manual_seed(int(seed))
+        self.device = torch.device(device)
+        # only where the device multiplies bf16 in hardware (flora.hardware)
+        self.bf16 = bf16_on(self.device, params.bf16)
+        self.gen = torch.Generator().manual_seed(int(seed))  # weight init everywhere; noise on the CPU
+        # A CUDA Generator cannot share the CPU one's stream; its own seed keeps GPU runs reproducible.
+        self.noise_gen = self.gen if self.device.type == "cpu" else \
+            torch.Generator(self.device).manual_seed(int(seed))
         p = params
-        self.actor = BatchedMLP(1, p.obs_dim, p.hidden, p.layers, 2 * p.act_dim, self.gen)
-        self.log_alpha = torch.tensor(math.log(p.init_temperature), requires_grad=True)
+        self.actor = BatchedMLP(1, p.obs_dim, p.hidden, p.layers, 2 * p.act_dim, self.gen).to(self.device)
+        self.log_alpha = torch.tensor(math.log(p.init_temperature), requires_grad=True, device=self.device)
         self.target_entropy = -float(p.act_dim)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=p.lr, foreach=True)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=p.alpha_lr, betas=(0.9, 0.999))
@@ -124,8 +136,8 @@ class SAC:
     def reset_critic(self) -> None:
         """New critic, target and optimiser (PEBBLE's ``reset_critic``); actor and temperature are kept."""
         p = self.p
-        self.critic = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen)
-        self.critic_target = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen)
+        self.critic = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen).to(self.device)
+        self.critic_target = BatchedMLP(2, p.obs_dim + p.act_dim, p.hidden, p.layers, 1, self.gen).to(self.device)
         self.critic_target.load_state_dict(self.critic.state_dict())
         for t in self.critic_target.parameters():
             t.requires_grad_(False)
@@ -136,7 +148,11 @@ class SAC:
         return self.log_alpha.exp()
 
     def _autocast(self) -> contextlib.AbstractContextManager:
-        return torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
+        return autocast(self.device, self.bf16)
+
+    def _noise(self, shape: torch.Size) -> torch.Tensor:
+        """Standard normal noise of ``shape`` on the agent's device (the only randomness after init)."""
+        return torch.randn(shape, generator=self.noise_gen, device=self.device)
 
     def _policy(self, obs: torch.Tensor, detach: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """obs (B, D_o) -> (mu, log_std), each (B, D_a) float32."""
@@ -149,7 +165,7 @@ class SAC:
         """Reparameterised tanh-Gaussian sample: (action (B, D_a), log_prob (B,))."""
         mu, log_std = self._policy(obs)
         std = log_std.exp()
-        eps = torch.randn(mu.shape, generator=self.gen)
+        eps = self._noise(mu.shape)
         u = mu + std * eps
         a = torch.tanh(u)
         # log N(u; mu, std) - sum log(1 - tanh(u)^2), the latter in the stable softplus form
@@ -165,13 +181,14 @@ class SAC:
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
     def act(self, obs: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        o = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
+        # one small copy each way per env step: the observation in, the action out
+        o = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1).to(self.device)
         mu, log_std = self._policy(o)
         if deterministic:
             a = torch.tanh(mu)
         else:
-            a = torch.tanh(mu + log_std.exp() * torch.randn(mu.shape, generator=self.gen))
-        return a[0].numpy().astype(np.float32)
+            a = torch.tanh(mu + log_std.exp() * self._noise(mu.shape))
+        return a[0].cpu().numpy().astype(np.float32)
 
     # ------------------------------------------------------------------ learning
     def update(self, batch: ReplayBatch) -> dict[str, float]:
@@ -209,18 +226,26 @@ class SAC:
         if self.updates % p.target_every == 0:
             with torch.no_grad():
                 torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), p.tau)
-        return {"sac/critic_loss": float(critic_loss.detach()), "sac/actor_loss": float(actor_loss.detach()),
-                "sac/alpha": float(alpha), "sac/entropy": float(-logp.detach().mean()),
-                "sac/q": float(q.detach().mean())}  # noqa: E501
+        # one device-to-host copy for all five (each float() of a GPU tensor would be a copy and a sync)
+        keys = ("sac/critic_loss", "sac/actor_loss", "sac/alpha", "sac/entropy", "sac/q")
+        values = torch.stack([critic_loss.detach(), actor_loss.detach(), alpha, -logp.detach().mean(),
+                              q.detach().mean()]).tolist()
+        return dict(zip(keys, values))
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict:
-        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
-                "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "alpha_opt": self.alpha_opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+        """Tensors on the agent's device (checkpoints copy them to the host); Generator states are CPU bytes."""
+        out = {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+               "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().clone(),
+               "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+               "alpha_opt": self.alpha_opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+        if self.noise_gen is not self.gen:  # a CPU agent's state keeps exactly its old keys
+            out["noise_gen"] = self.noise_gen.get_state()
+        return out
 
     def load_state_dict(self, state: dict) -> None:
+        """Loads a state from any device (a checkpoint's is on the CPU): modules, log α and Adam's moments are
+        copied onto this agent's device."""
         self.actor.load_state_dict(state["actor"])
         self.critic.load_state_dict(state["critic"])
         self.critic_target.load_state_dict(state["critic_target"])
@@ -231,9 +256,11 @@ class SAC:
         self.critic_opt.load_state_dict(copy.deepcopy(state["critic_opt"]))
         self.alpha_opt.load_state_dict(copy.deepcopy(state["alpha_opt"]))
         self.gen.set_state(state["gen"])
+        if self.noise_gen is not self.gen and "noise_gen" in state:  # absent: a state saved by a CPU agent
+            self.noise_gen.set_state(state["noise_gen"])
         self.updates = int(state["updates"])
 
     def actor_numpy(self) -> dict[str, np.ndarray]:
         """The actor's weights as numpy arrays: what crosses to evaluation workers (no tensors cross)."""
-        return {k: v.detach().numpy().copy() for k, v in self.actor.state_dict().items()}
+        return {k: v.detach().cpu().numpy().copy() for k, v in self.actor.state_dict().items()}
 

@@ -18,6 +18,7 @@ AdapterKind = Literal["", "lora", "full"]
 SchemeKind = Literal["", "supervised", "surf", "cotrain"]
 Selector = Literal["uniform", "disagreement", "entropy"]
 BankPolicy = Literal["random", "noisy", "agents"]
+Device = Literal["auto", "cpu", "cuda"]  # flora.hardware.DEVICES
 ADAPTERS = tuple(a for a in get_args(AdapterKind) if a)
 SCHEMES = tuple(s for s in get_args(SchemeKind) if s)
 SELECTORS = get_args(Selector)
@@ -49,7 +50,7 @@ class BankConfig:
     """The frozen segment bank of the offline tier. Built on first use and cached by content hash."""
 
     path: str = Field(default="", description=(
-        "an existing bank file; '' = collect (and cache) one from the fields below"))
+        "an existing bank file; '' = collect (and cache) one as the other bank keys say"))
     steps: Int = Field(default=30_000, gt=0, description="env steps collected into the bank")
     policy: BankPolicy = Field(default="agents", description=(
         "who acts while the bank is collected: agents = SAC snapshots from random to competent (with action noise) "
@@ -216,7 +217,8 @@ class EvalConfig:
 
 @dataclass(frozen=True, config=SECTION)
 class ResourcesConfig:
-    """Resources per role, used by the Ray executor; the inline executor honours ``learner_threads``."""
+    """Resources per role. The Ray executor reserves them per role in one placement group; the inline executor
+    honours ``learner_threads`` and ``device``."""
 
     env_workers: Int = Field(default=1, ge=1, description="env-worker actors (bank collection and evaluation)")
     cpus_per_env_worker: Float = Field(default=0.5, ge=0, description="Ray CPUs reserved per env worker")
@@ -228,3 +230,10 @@ class ResourcesConfig:
     learner_threads: Int = Field(default=1, ge=1, description=(
         "torch intra-op threads; fixed so inline and Ray runs agree bitwise"))
     max_restarts: Int = Field(default=2, ge=0, description="env-worker restarts after a crash")
+    device: Device = Field(default="auto", description=(
+        "where the reward learner (training, relabelling, evaluation) and, online, the SAC agent and its replay "
+        "buffer compute: auto = a GPU when the role sees one (under Ray: when it reserved GPUs), else the CPU; "
+        "cpu; cuda (an error where none is visible)"))
+    coordinator_gpus: Float = Field(default=0.0, ge=0, description=(
+        "Ray GPUs reserved for the trial's coordinator, which owns the SAC agent and replay buffer of online "
+        "trials (fractions share a card)"))

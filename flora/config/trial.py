@@ -128,11 +128,15 @@ class TrialConfig:
         return self.env.style or registry.spec(self.env.name).default_style
 
     def unread_fields(self) -> frozenset[str]:
-        """Dotted fields the resolved method never reads: a full fine-tune ignores the LoRA shape
+        """Dotted fields the resolved method and mode never read: a full fine-tune ignores the LoRA shape
         (``adapter.rank/alpha/targets``), ``scheme.surf.*`` reach only SURF and ``scheme.cotrain.*`` only
-        co-training. The one statement of that rule: sweeps collapse grid points that differ only here into one
-        computation, and tracking tags and reports leave these fields out."""
+        co-training, and an offline trial has no SAC agent and no PEBBLE schedule (``agent.*``, ``online.*``,
+        ``psi0.online_steps``). The one statement of that rule: sweeps collapse grid points that differ only here
+        into one computation, and MLflow params, tracking tags and reports leave these fields out."""
         out: set[str] = set()
+        if self.mode == "offline":
+            out |= {"psi0.online_steps", *(f"{section}.{f.name}" for section in ("agent", "online")
+                                           for f in dataclasses.fields(getattr(self, section)))}
         if self.adapter_kind != "lora":
             out |= {"adapter.rank", "adapter.alpha", "adapter.targets"}
         for section in ("surf", "cotrain"):

@@ -14,6 +14,10 @@
 * seeded physics: the constructor seed, or ``reset(seed=...)``, fixes every random initial state,
   so the same seed and actions reproduce a trajectory bit for bit.
 
+* ``render()``: with ``render_mode="rgb_array"`` (:func:`flora.envs.registry.make`, or ``gymnasium.make`` of a
+  ``flora/<task>`` id, :mod:`flora.envs.gym`) an ``(height, width, 3)`` uint8 frame of the current state from
+  the task's camera, rendered offscreen by MuJoCo (``MUJOCO_GL=egl`` or ``osmesa`` where there is no display).
+
 Subclasses implement :meth:`_reset_sim`, :meth:`step` and :meth:`mj`. The base keeps the
 per-step work small: the action map is precomputed and skipped when the bounds are already
 [-1, 1] (a 1.3x overhead budget over the library's own step, bench/envs.py, leaves ~9 us on
@@ -22,6 +26,8 @@ cheetah's 30 us step).
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from typing import Any
 
 import gymnasium
@@ -30,6 +36,16 @@ import numpy as np
 
 from flora.envs import styles as style_lib
 from flora.envs.registry import TaskSpec
+
+# Envs holding an offscreen renderer. MuJoCo frees an EGL context through module globals that are gone once the
+# interpreter tears its modules down (an AttributeError printed at exit), so renderers still open then are closed
+# at exit, by a handler registered after MuJoCo's GL backend was imported (atexit runs the last-registered first).
+_RENDERING: weakref.WeakSet[FloraEnv] = weakref.WeakSet()
+
+
+def _close_renderers() -> None:
+    for env in list(_RENDERING):
+        env.close_renderer()
 
 
 class FloraEnv(gymnasium.Env):
@@ -41,7 +57,10 @@ class FloraEnv(gymnasium.Env):
       t: steps taken in the current episode (0 right after ``reset``).
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}
+    render_mode: str | None = None
+    camera: int | str = -1  # the camera frames are rendered from (-1: MuJoCo's free camera); subclasses name one
+    camera_upside_down = False  # turn frames by 180 degrees (a rotation, never a mirror image)
 
     def __init__(self, task: TaskSpec, seed: int, low: np.ndarray, high: np.ndarray):
         """Args:
@@ -109,6 +128,44 @@ class FloraEnv(gymnasium.Env):
         self.t = 0
         self._needs_reset = False
         return obs, {}
+
+    # -- rendering ------------------------------------------------------------------------------
+    def set_render(self, mode: str | None, width: int = 320, height: int = 240) -> None:
+        """Choose the render mode (None or "rgb_array") and frame size; the frame rate is the control rate."""
+        if mode not in (None, "rgb_array"):
+            raise ValueError(f"{self.task.name}: render_mode must be None or 'rgb_array', got {mode!r}")
+        model, _ = self.mj()
+        control_dt = float(model.opt.timestep) * int(getattr(self, "n_sub_steps", 1))
+        self.metadata = {**type(self).metadata, "render_fps": int(round(1.0 / control_dt))}
+        self.render_mode, self._render_size = mode, (int(height), int(width))
+
+    def render(self) -> np.ndarray | None:
+        """The current frame, ``(height, width, 3)`` uint8, in ``rgb_array`` mode; None without a render mode."""
+        if self.render_mode is None:
+            return None
+        model, data = self.mj()
+        renderer = getattr(self, "_renderer", None)
+        if renderer is None:
+            height, width = getattr(self, "_render_size", (240, 320))
+            try:
+                renderer = mujoco.Renderer(model, height=height, width=width)
+            except Exception as exc:  # noqa: BLE001 - no GL backend: say how to get one
+                raise RuntimeError(f"{self.task.name}: MuJoCo cannot render here ({exc}); without a display set "
+                                   "MUJOCO_GL=egl (or osmesa) before flora is imported") from None
+            self._renderer = renderer
+            if not _RENDERING:
+                atexit.unregister(_close_renderers)
+                atexit.register(_close_renderers)
+            _RENDERING.add(self)
+        renderer.update_scene(data, camera=self.camera)
+        frame = renderer.render()
+        return np.ascontiguousarray(frame[::-1, ::-1]) if self.camera_upside_down else frame
+
+    def close_renderer(self) -> None:
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None:
+            renderer.close()
+            self._renderer = None
 
     def _check_running(self) -> None:
         if self._needs_reset:

@@ -34,8 +34,12 @@ class DMCEnv(FloraEnv):
       n_sub_steps: physics steps per control step (walker 10, cheetah 1, quadruped 4).
     """
 
+    # the camera frames are rendered from: the ones dm_control's own videos of these tasks use (tracking the body)
+    CAMERAS = {"walker": "side", "cheetah": "side", "quadruped": "x"}
+
     def __init__(self, task: TaskSpec, seed: int):
         domain, name = task.name.split("-", 1)
+        self.camera = self.CAMERAS.get(domain, 0)
         self.suite_env = suite.load(domain, name, task_kwargs={"random": int(seed), "time_limit": float("inf")})
         spec = self.suite_env.action_spec()
         super().__init__(task, seed, spec.minimum, spec.maximum)
@@ -94,4 +98,5 @@ class DMCEnv(FloraEnv):
         return obs, reward, terminated, truncated, info
 
     def close(self) -> None:
+        self.close_renderer()
         self.suite_env.close()

@@ -33,6 +33,11 @@ class MetaWorldEnv(FloraEnv):
       n_sub_steps: physics steps per control step (metaworld's ``frame_skip``, 5).
     """
 
+    camera = "corner"  # Meta-World's own view of the table, gripper and object
+    # Through mujoco.Renderer the corner cameras show the scene upside down (the arm hangs from the top edge, the
+    # table's underside faces the viewer); a 180-degree turn shows it upright.
+    camera_upside_down = True
+
     def __init__(self, task: TaskSpec, seed: int):
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
@@ -80,4 +85,5 @@ class MetaWorldEnv(FloraEnv):
         return obs.astype(np.float32), reward, False, truncated, info
 
     def close(self) -> None:
+        self.close_renderer()
         self.mw_env.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -54,13 +55,19 @@ def spec(name: str) -> TaskSpec:
                        f"{sorted(a for t in TASKS for a in t.aliases)})") from None
 
 
-def make(name: str, seed: int):
-    """Build task ``name`` with physics seeded by ``seed``. Returns a :class:`flora.envs.base.FloraEnv`."""
+def make(name: str, seed: int, render_mode: str | None = None, width: int = 320, height: int = 240):
+    """Build task ``name`` with physics seeded by ``seed``. Returns a :class:`flora.envs.base.FloraEnv`;
+    ``render_mode="rgb_array"`` makes ``render()`` return ``(height, width, 3)`` frames."""
     s = spec(name)
+    env: Any
     if s.suite == "dm_control":
         from flora.envs.dmc import DMCEnv
 
-        return DMCEnv(s, seed)
-    from flora.envs.metaworld import MetaWorldEnv
+        env = DMCEnv(s, seed)
+    else:
+        from flora.envs.metaworld import MetaWorldEnv
 
-    return MetaWorldEnv(s, seed)
+        env = MetaWorldEnv(s, seed)
+    if render_mode is not None:
+        env.set_render(render_mode, width, height)
+    return env

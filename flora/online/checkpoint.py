@@ -11,6 +11,10 @@ A checkpoint is one directory ``RUN_DIR/checkpoint`` holding
 
 Nothing in it is a pickle, and nothing is unpickled on resume: a run directory from elsewhere is data, never code.
 
+Devices: everything is stored from host copies (an agent on a GPU holds its weights and Adam moments there) and
+:func:`load` returns host tensors and arrays; the agent's and buffer's ``load_state_dict`` put them back on the
+trial's device. A checkpoint therefore does not depend on the device that wrote it.
+
 It is written to a sibling temp directory and swapped in with renames, so a crash while saving leaves
 the previous checkpoint intact (nothing half-written; what finished stays finished).
 """
@@ -24,6 +28,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+import torch
 
 from flora.config import flatten
 from flora.errors import ConfigError, DataError
@@ -44,14 +49,14 @@ def save(run_dir: Path, meta: dict[str, Any], agent_state: dict, adapter: dict[s
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    save_tree(tmp / "agent", agent_state)
+    save_tree(tmp / "agent", _on_host(agent_state))
     if adapter is not None:
         # dict[str, Any]: numpy's stub lets a **dict[str, ndarray] fill savez's allow_pickle: bool
         np.savez(tmp / "adapter.npz", **cast(dict[str, Any], adapter))
     if prefs is not None and len(prefs):
         save_preferences(tmp / "preferences.npz", prefs)
     if buffer_state is not None:
-        save_tree(tmp / "buffer", buffer_state)
+        save_tree(tmp / "buffer", _on_host(buffer_state))
     (tmp / "meta.json").write_text(json.dumps(meta))
     old = run_dir / f".{CKPT}.old"
     if old.exists():
@@ -62,6 +67,19 @@ def save(run_dir: Path, meta: dict[str, Any], agent_state: dict, adapter: dict[s
     if old.exists():
         shutil.rmtree(old)
     return final
+
+
+def _on_host(tree: Any) -> Any:
+    """``tree`` with every tensor on the CPU; host tensors pass as they are (``Tensor.cpu`` copies nothing)."""
+    if isinstance(tree, torch.Tensor):
+        return tree.detach().cpu()
+    if isinstance(tree, dict):
+        return {k: _on_host(v) for k, v in tree.items()}
+    if isinstance(tree, list):
+        return [_on_host(v) for v in tree]
+    if isinstance(tree, tuple):  # Adam's betas: tree_io keeps tuples apart from lists
+        return tuple(_on_host(v) for v in tree)
+    return tree
 
 
 def load(run_dir: Path, config: dict[str, Any]) -> dict[str, Any]:

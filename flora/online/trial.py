@@ -43,6 +43,7 @@ from flora.agents.sac import SAC, SACParams
 from flora.config import PAPER_FEEDBACK_EVERY, TrialConfig, to_dict
 from flora.envs import registry
 from flora.errors import DataError
+from flora.hardware import resolve_device
 from flora.loop import PreferenceLoop, RecentEpisodes, round_sizes
 from flora.metrics import MetricSink, NullSink
 from flora.online import checkpoint as ckpt
@@ -101,8 +102,11 @@ class OnlineTrial:
         if self.learned:
             check_psi0(c)  # before the replay buffer, env and SAC are built: a named ψ0 must be this trial's
         threads = c.resources.learner_threads
-        self.agent = SAC(sac_params(c, s.obs_dim, s.act_dim, s.suite), self.streams.seed("agent"), threads=threads)
-        self.buffer = ReplayBuffer(c.online.steps, s.obs_dim, s.act_dim, s.styles, self.style)
+        # the agent and its buffer share one device, so batches never cross; the CPU keeps its old code paths
+        self.device = resolve_device(c.resources.device)
+        self.agent = SAC(sac_params(c, s.obs_dim, s.act_dim, s.suite), self.streams.seed("agent"), threads=threads,
+                         device=self.device)
+        self.buffer = ReplayBuffer(c.online.steps, s.obs_dim, s.act_dim, s.styles, self.style, device=self.device)
         self.env = registry.make(s.name, self.streams.seed("train-env"))
         self.act_rng = self.streams.rng("seed-actions")
         self.query_rng = self.streams.rng("queries")
@@ -123,7 +127,8 @@ class OnlineTrial:
             self.learner = self.roles.learner(LearnerSpec(
                 psi0, s.obs_dim + s.act_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme,
                 c.query.segment, seed=self.streams.seed("learner"), threads=threads,
-                d_orig_path=str(d_orig) if d_orig is not None and d_orig.exists() else ""))
+                d_orig_path=str(d_orig) if d_orig is not None and d_orig.exists() else "",
+                device=c.resources.device))  # as asked: the learner's process resolves it against its own GPUs
             if psi0:  # a ψ0 to compare with (not PEBBLE from scratch): score the reward as the offline tier does
                 self._reward_eval_setup()
         n = c.resources.env_workers

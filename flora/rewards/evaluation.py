@@ -5,7 +5,9 @@ Written against plain callables so it does not depend on the reward-model code:
   reward_fn(inputs: (N, D_o + D_a) float32) -> (N,)   # the ensemble-mean per-step reward r̂(s, a)
 
 Inputs are obs first, then action (``SegmentBatch.inputs`` layout). Every function batches its calls to
-``reward_fn`` (one call per quantity, never per step), so it is cheap for any batched model.
+``reward_fn`` (one call per quantity, never per step), so it is cheap for any batched model. Only numpy crosses
+that boundary, so a learner on any device (``RewardLearner.reward`` moves rows to its device and the rewards
+back) is evaluated by exactly the same code, and every random draw here stays on the caller's numpy generator.
 
 Metric names returned by :func:`evaluate_reward` are logged by trials and must stay stable:
 ``pref_acc/original``, ``pref_acc/target``, ``epic/original``, ``epic/target``, ``epic/style`` and, given ψ0's

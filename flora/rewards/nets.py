@@ -21,6 +21,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from flora.hardware import autocast
+
 LEAKY_SLOPE = 0.01  # nn.LeakyReLU() default; the reference never changes it
 
 
@@ -78,6 +80,11 @@ class RewardEnsemble(nn.Module):
             torch.manual_seed(int(seed))
             self.members: nn.ModuleList = nn.ModuleList(build_member(in_dim, hidden, layers) for _ in range(members))
 
+    @property
+    def device(self) -> torch.device:
+        """Where the weights live (all of them: the learner moves the whole ensemble, adapter included)."""
+        return next(self.parameters()).device
+
     # ------------------------------------------------------------------ forward passes (tensors)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -112,6 +119,9 @@ class RewardEnsemble(nn.Module):
         When every Linear slot of a member has a plain equivalent (ψ0, full fine-tune, or merged LoRA) the member
         runs as ``F.linear`` + in-place activations (no module dispatch); otherwise (unmerged LoRA) its module
         forward is used.
+
+        Rows are computed on the ensemble's :attr:`device` and copied back into the numpy output; ``bf16`` must
+        already be resolved for that device (:func:`flora.hardware.bf16_on`).
         """
         x = np.ascontiguousarray(inputs, dtype=np.float32)
         if x.ndim != 2 or x.shape[1] != self.in_dim:
@@ -119,20 +129,22 @@ class RewardEnsemble(nn.Module):
         out = np.empty(x.shape[0], dtype=np.float32)
         chunk = max(1, int(chunk))
         dtype = torch.bfloat16 if bf16 else torch.float32
+        device = self.device
         with torch.inference_mode():
             plans = [self._fast_plan(cast(nn.Sequential, m), dtype) for m in self.members]
             for s in range(0, x.shape[0], chunk):
                 part = x[s:s + chunk]
                 # Banks hand out read-only arrays; torch warns on those even though inference never writes.
-                xb = torch.from_numpy(part if part.flags.writeable else part.copy())
-                acc = torch.zeros(xb.shape[0], dtype=torch.float32)
+                # On the CPU ``.to`` returns the same tensor, so that path is copy-free as before devices existed.
+                xb = torch.from_numpy(part if part.flags.writeable else part.copy()).to(device)
+                acc = torch.zeros(xb.shape[0], dtype=torch.float32, device=device)
                 for member, plan in zip(self.members, plans):
                     if plan is None:
-                        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                        with autocast(device, bf16):
                             acc += member(xb).squeeze(-1).float()
                     else:
                         acc += _run_plan(plan, xb.to(dtype))
-                torch.from_numpy(out[s:s + chunk]).copy_(acc.div_(self.num_members))
+                torch.from_numpy(out[s:s + chunk]).copy_(acc.div_(self.num_members))  # copy_ crosses devices
         return out
 
     @staticmethod

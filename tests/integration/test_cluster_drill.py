@@ -126,6 +126,14 @@ def test_compose_services_structure():
     assert "ray start" in wc and "--address=ray-head:6379" in wc and "--block" in wc and "--head" not in wc
     assert "container_name" not in worker, "a fixed container name would break `--scale ray-worker=N`"
     assert _gib(worker["shm_size"]) >= 2
+    # The GPU worker group: opt-in (a profile, so CPU hosts start without it), the host's GPUs reserved
+    # through compose's device requests, and as many Ray GPUs announced as the trials may reserve.
+    gpu = services["ray-gpu-worker"]
+    assert gpu["profiles"] == ["gpu"] and gpu["image"] == flora_image
+    gc = _command(gpu)
+    assert "--address=ray-head:6379" in gc and "--num-gpus=" in gc and "--head" not in gc
+    assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
+    assert gpu["environment"] == worker["environment"]
 
     od = services["optuna-dashboard"]["command"]
     assert od[0] == "optuna-dashboard" and od[1] == "postgresql+psycopg2://optuna@postgres:5432/optuna"
@@ -141,7 +149,7 @@ def test_compose_services_structure():
     assert sub.get("restart", "no") == "no", "one-shot: resubmitting is a deliberate resume"
 
     # FLORA_CACHE on storage every Ray node shares.
-    for name in ("ray-head", "ray-worker"):
+    for name in ("ray-head", "ray-worker", "ray-gpu-worker"):
         env = services[name]["environment"]
         assert env["FLORA_CACHE"] == "/cache", name
         assert any(str(v).endswith(":/cache") for v in services[name]["volumes"]), name

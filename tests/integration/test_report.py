@@ -258,16 +258,22 @@ def test_empty_and_unknown_sweeps_say_so(sweep, tmp_path, capsys, monkeypatch):
     assert "0 of 6 trials finished" in md and "No finished trials yet" in md
     assert not list((out / "figures").glob("*.png"))
 
-    out = tmp_path / "unknown"
-    assert _report(stores, out, name="no-such-sweep") == 0
-    printed = capsys.readouterr().out
-    assert "no sweep named 'no-such-sweep'" in printed and "just-started" in printed and NAME in printed
-    assert "No sweep named 'no-such-sweep'" in html.unescape((out / "index.html").read_text())
+    out = tmp_path / "unknown"  # exit 2 naming the sweeps that exist, and no page that could be taken for a report
+    capsys.readouterr()
+    assert _report(stores, out, name="no-such-sweep") == 2
+    err = capsys.readouterr().err
+    assert "no sweep named 'no-such-sweep'" in err and "just-started" in err and NAME in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+    spec = tmp_path / "just-started.yaml"  # a spec file names its study (here by its stem: it has no name key)
+    spec.write_text("metric: {name: pref_acc/target, goal: maximize}\nparameters: {adapter.rank: {values: [4]}}\n")
+    assert _report(stores, tmp_path / "by-spec", "--no-log", name=str(spec)) == 0
+    assert "0 of 6 trials finished" in (tmp_path / "by-spec" / "report.md").read_text()
 
     missing = tmp_path / "nowhere" / "mlflow.db"
     out = tmp_path / "no-db"
-    assert report_main(["report", NAME, "--out", str(out), "--tracking-uri", f"sqlite:///{missing}"]) == 0
-    assert f"no MLflow database at sqlite:///{missing}" in (out / "report.md").read_text()
+    assert report_main(["report", NAME, "--out", str(out), "--tracking-uri", f"sqlite:///{missing}"]) == 2
+    assert f"no MLflow database at sqlite:///{missing}" in capsys.readouterr().err and not out.exists()
     assert not missing.exists(), "reading must not create a database"
 
     (tmp_path / "a-file").write_text("")

@@ -8,6 +8,7 @@ MLflow layout of each smoke run is checked in detail (docs/reference-notes.md, '
 from __future__ import annotations
 
 import shutil
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -19,6 +20,7 @@ pytest.importorskip("mlflow")
 from mlflow import MlflowClient  # noqa: E402
 from optuna.trial import TrialState  # noqa: E402
 
+from orchestration.store_layout import HEADLINE_METRICS  # noqa: E402
 from sweeps.cli import main  # noqa: E402
 from sweeps.resume import make_storage  # noqa: E402
 
@@ -40,6 +42,7 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     assert f"mlflow ui --backend-store-uri sqlite:///{tmp_path}/mlflow.db" in out
     assert f"optuna-dashboard sqlite:///{tmp_path}/optuna.db" in out
     name = f"{spec['name']}-smoke"
+    assert f"flora report {name} --out reports/{name} --tracking-uri sqlite:///{tmp_path}/mlflow.db" in out
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
     _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online)
@@ -77,10 +80,18 @@ def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bo
     for run in children:
         t = study.trials[int(run.data.tags["optuna.trial_number"])]
         assert run.info.run_id == t.user_attrs["mlflow_run_id"] and run.info.status == "FINISHED"
+        # the headline results reach the study too (optuna-dashboard's trial table), equal to the run's finals
+        shown = {k: v for k, v in t.user_attrs.items() if k in HEADLINE_METRICS}
+        assert shown and all(run.data.metrics[f"final/{k}"] == pytest.approx(v) for k, v in shown.items())
+        assert ("eval/original_return" in shown) == online and ("pref_acc/target" in shown) == (not online)
         assert run.info.run_name.startswith(f"t{t.number:04d}-")
         for key in ("method", "adapter", "scheme", "budget", "env", "seed", "flora.pareto", "flora.state"):
             assert key in run.data.tags, key
         assert run.data.tags["flora.state"] == "COMPLETE"
+        # provenance: the code (a git checkout here, as on CI), who ran it, the packages that change numbers
+        head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True)
+        assert run.data.tags["mlflow.source.git.commit"] == head.stdout.strip()
+        assert "torch=" in run.data.tags["flora.packages"] and run.data.tags["mlflow.user"]
         for metric in study.metric_names:
             assert run.data.metrics[f"final/{metric}"] == pytest.approx(
                 t.values[study.metric_names.index(metric)])
@@ -91,6 +102,9 @@ def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bo
             history = client.get_metric_history(run.info.run_id, "pref/labels_used")
             assert [(m.step, m.value) for m in history] == [(1000, 5.0), (2000, 10.0)]
             continue
-        assert run.data.params["query.budget"] == "20" and "adapter.rank" in run.data.params
+        assert run.data.params["query.budget"] == "20"
+        # exactly the params the trial read: the LoRA shape only for LoRA, no SAC or PEBBLE field offline
+        assert ("adapter.rank" in run.data.params) == (run.data.tags["adapter"] == "lora")
+        assert not [k for k in run.data.params if k.startswith(("agent.", "online.")) or k == "psi0.online_steps"]
         history = client.get_metric_history(run.info.run_id, "pref/labels_used")
         assert [m.step for m in history] == [int(m.value) for m in history] == [10, 20], "step = labels used"

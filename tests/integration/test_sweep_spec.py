@@ -133,3 +133,46 @@ def test_paper_table_resolves_the_papers_protocol_per_task():
             suite = "metaworld" if env in ("button-press", "button-press-wall", "drawer-close") else "dm_control"
             assert c.agent.resolved(suite)["batch"] == (512 if suite == "metaworld" else 256)
         assert got == [low, high], env
+
+
+def test_a_spec_file_without_a_name_is_named_after_the_file(tmp_path):
+    """W&B specs need no name; flora's study is then named after the file (and a dict spec still needs one)."""
+    from sweeps.spec import load_spec, parse_spec
+
+    path = tmp_path / "rank-study.yaml"
+    path.write_text("metric: {name: pref_acc/target, goal: maximize}\nparameters:\n  adapter.rank: {values: [2, 8]}\n"
+                    "method: grid\n")
+    assert load_spec(path).name == "rank-study"
+    with pytest.raises(SpecError, match="name: required key is missing"):
+        parse_spec({"metric": {"name": "pref_acc/target", "goal": "maximize"}, "method": "grid",
+                    "parameters": {"adapter.rank": {"values": [2, 8]}}})
+
+
+def test_per_round_metrics_a_pruner_may_name_are_what_trials_log():
+    from sweeps.spec import ONLINE_ROUND_METRICS, parse_spec
+
+    spec = {"name": "p", "metric": {"name": "pref_acc/target", "goal": "maximize"}, "run_cap": 2,
+            "parameters": {"adapter.rank": {"values": [2, 8]}},
+            "early_terminate": {"type": "median", "metric": "reward/train_acc", "goal": "maximize"}}
+    assert parse_spec(spec).early_terminate.metric == "reward/train_acc"
+    assert "sac/critic_loss" in ONLINE_ROUND_METRICS and "eval/original_return" in ONLINE_ROUND_METRICS
+
+
+@pytest.mark.parametrize("extra,key,names", [
+    ({"program": "train.py"}, "program", "flora adapt"),
+    ({"command": ["python"]}, "command", "flora train"),
+    ({"project": "p"}, "project", "tracking_uri"),
+    ({"entity": "e"}, "entity", "MLFLOW_TRACKING_URI"),
+    ({"method": "bayes"}, "method", "method: gp"),
+    ({"early_terminate": {"type": "hyperband", "s": 2}}, "early_terminate.s", "min_iter, max_iter and eta"),
+    ({"early_terminate": {"type": "hyperband", "strict": True}}, "early_terminate.strict", "eta"),
+    ({"metric": {"name": "pref_acc/target", "goal": "maximize", "target": 0.9}}, "metric.target", "run_cap"),
+    ({"method": "random", "parameters": {"adapter.rank": {"values": [2, 8], "probabilities": [0.5, 0.5]}}},
+     "parameters.adapter.rank.probabilities", "values"),
+])
+def test_wandb_keys_are_refused_naming_what_to_use_instead(extra, key, names):
+    spec = {"name": "w", "metric": {"name": "pref_acc/target", "goal": "maximize"}, "run_cap": 2,
+            "parameters": {"adapter.rank": {"values": [2, 8]}}, **extra}
+    with pytest.raises(SpecError) as info:
+        parse_spec(spec)
+    assert info.value.key == key and names in str(info.value) and "unknown key" not in str(info.value)

@@ -128,3 +128,10 @@ def test_yaml_and_shell_forms_coerce_as_before():
                           "eval.alphas": "0.5, 1"})
     assert cfg.reward.bf16 is False and cfg.adapter.rank == 4 and isinstance(cfg.adapter.rank, int)
     assert cfg.adapter.alpha == 8.0 and isinstance(cfg.adapter.alpha, float) and cfg.eval.alphas == (0.5, 1.0)
+
+
+def test_an_offline_trial_reads_no_agent_or_online_field():
+    off = trial_config().unread_fields()
+    assert {"agent.hidden", "online.steps", "psi0.online_steps"} <= off and "psi0.queries" not in off
+    on = trial_config(mode="online").unread_fields()
+    assert not {"agent.hidden", "online.steps", "psi0.online_steps"} & on

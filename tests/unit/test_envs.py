@@ -199,3 +199,47 @@ def test_worker_info_and_zero_steps():
     assert w.collect(0, "random", 0) == []
     traj = w.collect(30, "random", 0)[0]
     assert traj.success.dtype == bool and len(traj) == 30
+
+
+_GYM_CHECK = """
+import json, sys
+import gymnasium, numpy as np
+from gymnasium.utils.env_checker import check_env
+import flora.envs.gym as g
+out = {}
+for env_id in g.IDS:
+    env = gymnasium.make(env_id, render_mode="rgb_array", width=160, height=120)
+    check_env(env.unwrapped, skip_render_check=False)  # gymnasium's checker, render included
+    env.reset(seed=3)
+    obs, r, term, trunc, info = env.step(env.action_space.sample())
+    frame = env.render()
+    again = gymnasium.make(env_id)  # no render mode: no frames, no GL context
+    again.reset(seed=3)
+    out[env_id] = {"shape": list(frame.shape), "dtype": str(frame.dtype), "std": float(frame.std()),
+                   "fps": env.metadata["render_fps"], "styles": sorted(info["styles"]), "none": again.render() is None}
+    env.close(); again.close()
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.e2e
+def test_every_task_is_a_registered_gymnasium_env_that_renders():
+    """gymnasium.make("flora/<task>") builds each task, gymnasium's env checker passes, and rgb_array frames come
+    from offscreen MuJoCo (EGL, in a fresh process: the GL backend is chosen when MuJoCo is imported)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, "-c", _GYM_CHECK], capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "MUJOCO_GL": "egl"})
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "Traceback" not in p.stderr and "Exception ignored" not in p.stderr, p.stderr[-2000:]
+    got = json.loads(p.stdout.strip().splitlines()[-1])
+    assert sorted(got) == sorted(f"flora/{n}" for n in registry.names())
+    for env_id, g in got.items():
+        assert g["shape"] == [120, 160, 3] and g["dtype"] == "uint8", env_id
+        assert g["std"] > 5, f"{env_id}: the frame is blank"
+        assert g["none"], f"{env_id}: render() without a render mode must return None"
+        assert g["styles"] == sorted(registry.spec(env_id.split("/", 1)[1]).styles)
+    assert got["flora/walker-walk"]["fps"] == 40 and got["flora/drawer-close"]["fps"] == 80  # the control rates

@@ -13,6 +13,7 @@ from flora.rewards.learner import RewardLearner, build_learner, build_learner_fr
 from flora.rewards.nets import RewardEnsemble
 from flora.rewards.schemes import SupervisedScheme
 from flora.types import PairBatch, Preferences, SegmentBatch
+from synthetic import random_segments
 
 OBS, ACT = 4, 2
 RCFG = RewardConfig(lr=3e-3, batch_pairs=16, epochs=5, early_stop_acc=0.0)
@@ -22,11 +23,8 @@ def psi0(seed: int = 0) -> RewardEnsemble:
     return RewardEnsemble(OBS + ACT, members=3, hidden=32, layers=3, seed=seed)
 
 
-def segments(rng: np.random.Generator, b: int, length: int) -> SegmentBatch:
-    return SegmentBatch(rng.standard_normal((b, length, OBS)).astype(np.float32),
-                        rng.uniform(-1, 1, (b, length, ACT)).astype(np.float32),
-                        np.zeros((b, length), np.float32), np.zeros((b, length), np.float32),
-                        np.zeros(b, np.int64), np.zeros(b, np.int64))
+def segments(rng: np.random.Generator, b: int, length: int, gt: float = 0.0) -> SegmentBatch:
+    return random_segments(rng, b, length, OBS, ACT, gt)
 
 
 def prefs(seed: int, b: int = 30, length: int = 8) -> Preferences:

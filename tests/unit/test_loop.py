@@ -244,7 +244,7 @@ def test_online_psi0_run_builds_the_same_learner_and_teacher_as_the_bank_one(tmp
     spec = registry.spec("walker-walk")
     streams = psi0_streams(3)
     assert online.learner_specs == [psi0_learner_spec(spec.obs_dim + spec.act_dim, cfg.reward, 10,
-                                                      streams.seed("learner"), 1)]
+                                                      streams.seed("learner"), 1, cfg.resources.device)]
     assert online.oracle_specs == [psi0_teacher_spec(cfg.oracle, 13, streams.seed("teacher"))]
 
     offline = KeepingRoles()

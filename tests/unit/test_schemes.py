@@ -19,15 +19,13 @@ from flora.rewards.schemes.base import BatchStream
 from flora.rewards.schemes.surf import crop_mask, draw_crops, gather_crops, pseudo_labels, surf_iterations
 from flora.seeding import make_rng
 from flora.types import PairBatch, Preferences, SegmentBatch
+from synthetic import random_segments
 
 OBS, ACT = 4, 2
 
 
 def segments(rng: np.random.Generator, b: int, length: int, gt: float = 0.0) -> SegmentBatch:
-    return SegmentBatch(rng.standard_normal((b, length, OBS)).astype(np.float32),
-                        rng.uniform(-1, 1, (b, length, ACT)).astype(np.float32),
-                        np.full((b, length), gt, np.float32), np.full((b, length), gt, np.float32),
-                        np.zeros(b, np.int64), np.zeros(b, np.int64))
+    return random_segments(rng, b, length, OBS, ACT, gt)
 
 
 def linear_prefs(seed: int, b: int = 40, length: int = 10) -> Preferences:

@@ -43,6 +43,13 @@ def test_every_method_runs_and_spends_exactly_its_budget(run, method):
     steps = [s for s, _ in sink.records]
     assert steps == sorted(steps) and steps[-1] == 20
     json.dumps(result)  # the result is JSON-able as written by `flora adapt --json`
+    # what a sweep's early_terminate.metric may name is what trials log per round
+    from sweeps.spec import OFFLINE_METRICS, OFFLINE_ROUND_METRICS
+
+    logged = {k for _, m in sink.records for k in m if not k.startswith("final/")}
+    assert logged and logged <= set(OFFLINE_ROUND_METRICS), logged - set(OFFLINE_ROUND_METRICS)
+    assert {k.removeprefix("final/") for _, m in sink.records for k in m if k.startswith("final/")} <= \
+        set(OFFLINE_METRICS) | {"psi0/" + k for k in OFFLINE_METRICS} | {"pref/labels_used"}
 
 
 @pytest.mark.e2e

@@ -45,10 +45,11 @@ class Adapter(Protocol):
         """Exact inverse of :meth:`merge` (idempotent)."""
 
     def adapter_state(self) -> dict[str, np.ndarray]:
-        """Adapter-only tensors as float32 numpy copies, keyed by stable names."""
+        """Adapter-only tensors as float32 numpy copies on the CPU (whatever the device), keyed by stable names."""
 
     def load_adapter_state(self, state: Mapping[str, np.ndarray]) -> None:
-        """Inverse of :meth:`adapter_state` (strict: same keys and shapes), into an attached adapter."""
+        """Inverse of :meth:`adapter_state` (strict: same keys and shapes), into an attached adapter; the values
+        land on each parameter's device."""
 
     def set_scale(self, multiplier: float) -> None:
         """Scale the adapter's delta by ``multiplier`` (LoRA: α/r · multiplier; 0 gives ψ0 back)."""

@@ -61,7 +61,7 @@ class FullAdapter:
         check_state({k: tuple(p.shape) for k, p in params.items()}, state, "full fine-tune")
         with torch.no_grad():
             for k, p in params.items():
-                p.copy_(torch.as_tensor(np.asarray(state[k]), dtype=p.dtype))
+                p.copy_(torch.as_tensor(np.asarray(state[k]), dtype=p.dtype, device=p.device))
 
     def set_scale(self, multiplier: float) -> None:
         if multiplier != 1.0:

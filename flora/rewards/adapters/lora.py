@@ -57,9 +57,12 @@ class LoRALinear(nn.Module):
             p.requires_grad_(False)
         self.rank, self.alpha, self.multiplier = int(rank), float(alpha), 1.0
         w = base_layer.weight
-        self.lora_A = nn.Parameter(torch.empty(self.rank, base_layer.in_features, dtype=w.dtype))
-        nn.init.kaiming_uniform_(self.lora_A, a=math.sqrt(5), generator=generator)
-        self.lora_B = nn.Parameter(torch.zeros(base_layer.out_features, self.rank, dtype=w.dtype))
+        # A is drawn on the CPU (the generator is a CPU one) and then joins the base layer's device, so its values
+        # are the same wherever ψ0 lives.
+        a = torch.empty(self.rank, base_layer.in_features, dtype=w.dtype)
+        nn.init.kaiming_uniform_(a, a=math.sqrt(5), generator=generator)
+        self.lora_A = nn.Parameter(a.to(w.device))
+        self.lora_B = nn.Parameter(torch.zeros(base_layer.out_features, self.rank, dtype=w.dtype, device=w.device))
         self.merged = False
         self._psi0_weight: torch.Tensor | None = None  # copy taken by merge(); not part of the state dict
 
@@ -92,6 +95,7 @@ class LoRALinear(nn.Module):
         """A plain Linear computing the same function, when one exists without extra work (used by predict)."""
         return self.base_layer if (self.merged or self.multiplier == 0.0) else None
 
+    # Both work in place on whatever device the weight is on; the ψ0 copy lives there too.
     @torch.no_grad()
     def merge(self) -> None:
         if self.merged:
@@ -215,7 +219,7 @@ class LoRAAdapter:
         check_state({k: tuple(p.shape) for k, p in params.items()}, state, "LoRA adapter")
         with torch.no_grad():
             for k, p in params.items():
-                p.copy_(torch.as_tensor(np.asarray(state[k]), dtype=p.dtype))
+                p.copy_(torch.as_tensor(np.asarray(state[k]), dtype=p.dtype, device=p.device))
 
     def set_scale(self, multiplier: float) -> None:
         """The "alpha dial": effective scale = α/r · multiplier; 0 evaluates ψ0, 1 the trained adapter."""

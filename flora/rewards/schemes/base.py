@@ -7,6 +7,10 @@ that generator, so a round is bitwise reproducible given the seed and thread cou
 queries themselves (stored segment length, the labelled window inside it, unlabelled pairs) it declares as a
 :class:`QueryNeeds`, which the preference loop (:mod:`flora.loop`) follows without knowing the scheme.
 
+Every tensor a scheme makes (inputs, labels, indices, crops, masks, counters) lives on ``FitContext.device``; the
+random draws stay numpy draws from that generator, in the same order on every device, so a GPU run consumes the
+same stream as a CPU run (only float rounding differs).
+
 Shared helpers here: numpy -> tensor conversion, per-member permutations (members train on their own shuffles
 of the same data, as B-Pref's ``train_reward``), an exhaust-then-reshuffle batch stream, and the one Adam step.
 """
@@ -14,7 +18,7 @@ of the same data, as B-Pref's ``train_reward``), an exhaust-then-reshuffle batch
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
@@ -22,6 +26,7 @@ import torch
 from torch import nn
 
 from flora.config import RewardConfig, SchemeConfig
+from flora.hardware import autocast
 from flora.types import PairBatch, Preferences
 
 if TYPE_CHECKING:
@@ -69,7 +74,9 @@ class FitContext:
       optimizer: the learner's Adam over ``params`` (state persists across rounds, as in the reference).
       params: the adapter's trainable parameters.
       cfg: batch size, epochs, early stop, label margin, lr.
-      bf16: run forward/backward under bfloat16 autocast (returns and losses stay float32).
+      bf16: run forward/backward under bfloat16 autocast (returns and losses stay float32); already resolved for
+        ``device`` (:func:`flora.hardware.bf16_on`).
+      device: where the ensemble lives; schemes put every tensor they make there (:meth:`tensor`).
     """
 
     ensemble: RewardEnsemble
@@ -77,13 +84,18 @@ class FitContext:
     params: list[nn.Parameter]
     cfg: RewardConfig
     bf16: bool = False
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @property
     def members(self) -> int:
         return len(self.ensemble.members)
 
     def autocast(self) -> contextlib.AbstractContextManager:
-        return torch.autocast("cpu", dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
+        return autocast(self.device, self.bf16)
+
+    def tensor(self, array: np.ndarray) -> torch.Tensor:
+        """A numpy array on :attr:`device` (on the CPU it shares the array's memory, as ``torch.from_numpy``)."""
+        return torch.from_numpy(array).to(self.device)
 
     def step(self, loss_per_member: torch.Tensor) -> None:
         """Sum the members' losses and take one Adam step (the reference's per-minibatch update)."""
@@ -120,10 +132,11 @@ class TrainingScheme(Protocol):
             rng: np.random.Generator) -> dict[str, float]: ...
 
 
-def pair_tensors(pairs: PairBatch) -> tuple[torch.Tensor, torch.Tensor]:
-    """(first, second) reward inputs, each (B, L, D) float32 (obs ‖ action). Only obs/act are read: a
-    scheme never sees the ground-truth reward fields of a pair."""
-    return torch.from_numpy(pairs.first.inputs()), torch.from_numpy(pairs.second.inputs())
+def pair_tensors(pairs: PairBatch, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(first, second) reward inputs, each (B, L, D) float32 (obs ‖ action), on ``device`` (None: the CPU).
+    Only obs/act are read: a scheme never sees the ground-truth reward fields of a pair."""
+    first, second = torch.from_numpy(pairs.first.inputs()), torch.from_numpy(pairs.second.inputs())
+    return (first, second) if device is None else (first.to(device), second.to(device))
 
 
 def member_permutations(rng: np.random.Generator, n: int, members: int) -> np.ndarray:

@@ -37,16 +37,16 @@ class CotrainScheme(SupervisedScheme):
         self._stream: BatchStream | None = None
 
     def _begin(self, ctx: FitContext, rng: np.random.Generator) -> None:
-        if self._orig is None:  # convert once; D_orig never changes
-            first, second = pair_tensors(self.d_orig.pairs)
-            self._orig = (first, second, torch.from_numpy(np.array(self.d_orig.label, dtype=np.float32)))
+        if self._orig is None or self._orig[0].device != ctx.device:  # convert once per device; D_orig never changes
+            first, second = pair_tensors(self.d_orig.pairs, ctx.device)
+            self._orig = (first, second, ctx.tensor(np.array(self.d_orig.label, dtype=np.float32)))
         self._stream = BatchStream(len(self.d_orig), ctx.members, ctx.cfg.batch_pairs, rng)
         self._loss_sum, self._correct, self._valid, self._batches = 0.0, 0, 0, 0
 
     def _auxiliary(self, ctx: FitContext) -> torch.Tensor | None:
         assert self._orig is not None and self._stream is not None  # set by _begin, which fit calls first
         first, second, label = self._orig
-        idx = torch.from_numpy(self._stream.next())
+        idx = ctx.tensor(self._stream.next())
         y = label[idx]
         logits = pair_logits(ctx.ensemble, first[idx], second[idx])
         loss = bt_loss(logits, y, ctx.cfg.label_margin)

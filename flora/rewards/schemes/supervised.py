@@ -50,18 +50,18 @@ class SupervisedScheme:
         n = len(labelled)
         if n == 0:
             raise ValueError("supervised fit needs at least one labelled pair")  # the learner guards this
-        first, second = pair_tensors(labelled.pairs)
-        label = torch.from_numpy(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
+        first, second = pair_tensors(labelled.pairs, ctx.device)
+        label = ctx.tensor(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
         self._begin(ctx, rng)
-        cfg, members = ctx.cfg, ctx.members
+        cfg, members, device = ctx.cfg, ctx.members, ctx.device
         steps, epochs, acc, loss_mean = 0, 0, 0.0, 0.0
         for _ in range(cfg.epochs):
             perms = member_permutations(rng, n, members)  # (M, n): own shuffle per member
-            correct = torch.zeros(members, dtype=torch.int64)
-            valid = torch.zeros(members, dtype=torch.int64)
+            correct = torch.zeros(members, dtype=torch.int64, device=device)
+            valid = torch.zeros(members, dtype=torch.int64, device=device)
             loss_sum = 0.0
             for s in range(0, n, cfg.batch_pairs):
-                idx = torch.from_numpy(perms[:, s:s + cfg.batch_pairs])  # (M, b)
+                idx = ctx.tensor(perms[:, s:s + cfg.batch_pairs])  # (M, b)
                 y = label[idx]
                 with ctx.autocast():
                     logits = pair_logits(ctx.ensemble, first[idx], second[idx])  # (M, b, 2) float32

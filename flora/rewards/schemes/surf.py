@@ -68,13 +68,14 @@ def gather_crops(x: torch.Tensor, idx: torch.Tensor, start: torch.Tensor, width:
     Steps past the end are clamped to the last step; the caller's mask zeroes everything beyond each crop's
     length, so those rows never contribute.
     """
-    pos = (start.unsqueeze(-1) + torch.arange(width)).clamp_(max=x.shape[1] - 1)  # (M, B, width)
+    steps = torch.arange(width, device=start.device)
+    pos = (start.unsqueeze(-1) + steps).clamp_(max=x.shape[1] - 1)  # (M, B, width)
     return x[idx.unsqueeze(-1), pos]
 
 
 def crop_mask(length: torch.Tensor, width: int) -> torch.Tensor:
     """(M, B, width) float32: 1 for the first ``length`` steps of each crop."""
-    return (torch.arange(width) < length.unsqueeze(-1)).to(torch.float32)
+    return (torch.arange(width, device=length.device) < length.unsqueeze(-1)).to(torch.float32)
 
 
 def pseudo_labels(logits: torch.Tensor, tau: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,9 +108,10 @@ class SurfScheme:
         crop = cfg.surf.crop
         return QueryNeeds(segment + 2 * crop, crop, segment, cfg.surf.unlabelled_ratio)
 
-    def _crops(self, rng: np.random.Generator, shape: tuple[int, ...], stored: int,
+    def _crops(self, ctx: FitContext, rng: np.random.Generator, shape: tuple[int, ...], stored: int,
                segment: int) -> tuple[torch.Tensor, ...]:
-        return tuple(torch.from_numpy(a) for a in draw_crops(rng, shape, stored, segment, self.cfg.surf.crop))
+        # Drawn in numpy and then moved: the device never draws, so every device consumes the same stream.
+        return tuple(ctx.tensor(a) for a in draw_crops(rng, shape, stored, segment, self.cfg.surf.crop))
 
     def _cropped_logits(self, ctx: FitContext, first: torch.Tensor, second: torch.Tensor, idx: torch.Tensor,
                         crops: tuple[torch.Tensor, ...], width: int) -> torch.Tensor:
@@ -173,23 +175,23 @@ class SurfScheme:
             raise ValueError(f"unlabelled pairs are {pool.first.length} steps, labelled ones {stored}")
 
         width = segment + cfg.surf.crop  # the longest crop; shorter ones are masked
-        first, second = pair_tensors(labelled.pairs)
-        label = torch.from_numpy(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
+        first, second = pair_tensors(labelled.pairs, ctx.device)
+        label = ctx.tensor(np.array(labelled.label, dtype=np.float32))  # a copy: Ray hands read-only arrays
         lab_stream = BatchStream(n, members, rcfg.batch_pairs, rng)
         if use_unlabelled:
-            u_first, u_second = pair_tensors(pool)
+            u_first, u_second = pair_tensors(pool, ctx.device)
             unl_stream = BatchStream(len(pool), members, max(1, round(rcfg.batch_pairs * cfg.surf.mu)), rng)
-        central = torch.arange(cfg.surf.crop, cfg.surf.crop + segment)
+        central = torch.arange(cfg.surf.crop, cfg.surf.crop + segment, device=ctx.device)
 
         iterations = surf_iterations(cfg, n, rcfg.batch_pairs)
         sup_sum = pseudo_sum = frac_sum = 0.0
-        correct = torch.zeros(members, dtype=torch.int64)
-        valid = torch.zeros(members, dtype=torch.int64)
+        correct = torch.zeros(members, dtype=torch.int64, device=ctx.device)
+        valid = torch.zeros(members, dtype=torch.int64, device=ctx.device)
         for _ in range(iterations):
             ctx.zero_grad()
-            idx = torch.from_numpy(lab_stream.next())  # (M, b)
+            idx = ctx.tensor(lab_stream.next())  # (M, b)
             y = label[idx]
-            crops = self._crops(rng, tuple(idx.shape), stored, segment)
+            crops = self._crops(ctx, rng, tuple(idx.shape), stored, segment)
             with ctx.autocast():
                 logits = self._cropped_logits(ctx, first, second, idx, crops, width)
                 sup = bt_loss(logits, y, rcfg.label_margin)  # (M,)
@@ -199,8 +201,8 @@ class SurfScheme:
             valid += v
             sup_sum += float(sup.detach().mean())
             if use_unlabelled:
-                uidx = torch.from_numpy(unl_stream.next())  # (M, bu)
-                u_crops = self._crops(rng, tuple(uidx.shape), stored, segment)
+                uidx = ctx.tensor(unl_stream.next())  # (M, bu)
+                u_crops = self._crops(ctx, rng, tuple(uidx.shape), stored, segment)
                 pseudo, keep = self._pseudo(ctx, u_first, u_second, uidx, central)
                 pseudo_sum += self._pseudo_backward(ctx, u_first, u_second, uidx, u_crops, pseudo, keep, width)
                 frac_sum += float(keep.mean())
