@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
 
                     r = run_offline_trial(cfg)
                     r.pop("probe", None)
+                    r.pop("reward_state", None)  # the adapted weights: not part of the table's record
                     r["wall_s"] = time.perf_counter() - t0
                     rows.append(r)
                     with path.open("a") as fh:

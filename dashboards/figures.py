@@ -302,9 +302,48 @@ def draw_pareto(trials, metric_names: Sequence[str], directions: Sequence[str], 
 
 
 # ------------------------------------------------------------------------------------------------ t-SNE
+# Colour scales of the reward maps, by what a panel shows (scale key -> colourbar label, colour map). The
+# true original and target rewards are in the same units (the target adds w × style to the original), so
+# they share one scale: the map then shows where the style term moves the reward. The style term alone gets
+# its own (on the reward's scale a small term would be a flat colour). ψ0 and every adapted reward are
+# outputs of the same tanh-bounded network, fitted to preferences, which fix neither their offset nor their
+# units relative to the true reward: they share a scale with each other, never with the true rewards.
+# Different colour maps per scale keep panels that are not comparable from looking comparable.
+TSNE_SCALES = {"true": ("true reward (shared: original, target)", "viridis"),
+               "style": ("style term (own scale)", "cividis"),
+               "learned": ("learned reward (shared: ψ0, adapted)", "plasma")}
+
+
+def tsne_panels(best: dict[tuple, Any], x: np.ndarray, first: dict, weight: float) -> list[tuple[str, np.ndarray, str]]:
+    """(title, values, scale key) per panel: the true rewards, then ψ0 and each method's adapted reward."""
+    original, style = np.asarray(first["original"], dtype=float), np.asarray(first["style"], dtype=float)
+    panels = [("original reward", original, "true"), (f"target = original + {weight:g} × style",
+                                                      original + weight * style, "true"),
+              ("style reward", style, "style"), ("ψ0", np.asarray(first["psi0"], dtype=float), "learned")]
+    for (m,), t in sorted(best.items(), key=lambda kv: method_key(kv[0][0])):
+        # Average only replicates that probed the same inputs (the probe depends on the bank alone).
+        same = [np.asarray(r["probe"]["adapted"], dtype=float) for r in t.results if r.get("probe")
+                and np.shape(r["probe"]["inputs"]) == x.shape and np.allclose(r["probe"]["inputs"], x, atol=1e-4)]
+        if same:
+            panels.append((f"{m} (#{t.number} {t.config_label()})", np.mean(same, axis=0), "learned"))
+    return panels
+
+
+def tsne_norms(panels: Sequence[tuple[str, np.ndarray, str]]) -> dict[str, tuple[float, float] | None]:
+    """Per scale key, the colour range of all its panels together: their pooled 2nd..98th percentile (a few
+    extreme rewards would otherwise flatten the map); None for a constant quantity."""
+    out: dict[str, tuple[float, float] | None] = {}
+    for key in dict.fromkeys(k for _, _, k in panels):
+        pooled = np.concatenate([v for _, v, k in panels if k == key])
+        lo, hi = (float(q) for q in np.percentile(pooled, [2, 98]))
+        out[key] = (lo, hi) if hi > lo else None
+    return out
+
+
 def draw_tsne(trials, objective, out: Path, seed: int = 0) -> list[Figure] | str:
     """Paper Fig. 2: a t-SNE map of the probe state-action pairs (shared by all trials of a bank),
-    coloured by the original and style rewards, ψ0, and each method's adapted reward (seed mean)."""
+    coloured by the true original, target and style rewards (first row), ψ0 and each method's adapted
+    reward (seed mean; next rows), on the colour scales of ``TSNE_SCALES``."""
     from sklearn.manifold import TSNE
     from sklearn.preprocessing import StandardScaler
 
@@ -314,39 +353,37 @@ def draw_tsne(trials, objective, out: Path, seed: int = 0) -> list[Figure] | str
     figs = []
     for env in sorted({t.env for t in with_probe}):
         best = best_per([t for t in with_probe if t.env == env], lambda t: (t.method,), objective)
-        first = next(r["probe"] for t in best.values() for r in t.results if r.get("probe"))
+        result = next(r for t in best.values() for r in t.results if r.get("probe"))
+        first = result["probe"]
         x = np.asarray(first["inputs"], dtype=float)
-        panels = [("original reward", np.asarray(first["original"])), ("style reward", np.asarray(first["style"])),
-                  ("ψ0", np.asarray(first["psi0"]))]
-        for (m,), t in sorted(best.items(), key=lambda kv: method_key(kv[0][0])):
-            # Average only replicates that probed the same inputs (the probe depends on the bank alone).
-            same = [np.asarray(r["probe"]["adapted"]) for r in t.results if r.get("probe")
-                    and np.shape(r["probe"]["inputs"]) == x.shape and np.allclose(r["probe"]["inputs"], x, atol=1e-4)]
-            if same:
-                panels.append((f"{m} (#{t.number} {t.config_label()})", np.mean(same, axis=0)))
+        weight = float(((result.get("config") or {}).get("env") or {}).get("style_weight", 1.0))
+        panels = tsne_panels(best, x, first, weight)
+        norms = tsne_norms(panels)
         # Standardise first: observation features in different units would otherwise decide the distances.
         z = StandardScaler().fit_transform(x)
         perplexity = float(min(30.0, max(2.0, (len(z) - 1) / 3)))
         emb = TSNE(n_components=2, perplexity=perplexity, init="pca", random_state=seed).fit_transform(z)
-        cols = 3 if len(panels) in (5, 6) else min(4, len(panels))
-        rows = math.ceil(len(panels) / cols)
-        fig, axes = _panels(rows, cols, 3.6, 3.2)
-        for i, ax in enumerate(axes.flat):
-            if i >= len(panels):
-                ax.axis("off")
-                continue
-            label, values = panels[i]
-            # Colour range = 2nd..98th percentile: a few extreme rewards would otherwise flatten the map.
-            lo, hi = np.percentile(values, [2, 98]) if np.ptp(values) > 0 else (None, None)
-            sc = ax.scatter(emb[:, 0], emb[:, 1], c=values, cmap="viridis", s=8, vmin=lo, vmax=hi)
-            fig.colorbar(sc, ax=ax, fraction=0.046)
+        learned = panels[3:]
+        cols = max(3, min(4, len(learned)))
+        fig, axes = _panels(1 + math.ceil(len(learned) / cols), cols, 3.6, 3.2)
+        slots = [axes[0][c] for c in range(cols)][:3] + [ax for row in axes[1:] for ax in row]
+        for ax in axes.flat:
+            ax.axis("off")
+        for ax, (label, values, key) in zip(slots, panels):
+            ax.axis("on")
+            lo, hi = norms[key] or (None, None)
+            sc = ax.scatter(emb[:, 0], emb[:, 1], c=values, cmap=TSNE_SCALES[key][1], s=8, vmin=lo, vmax=hi)
+            fig.colorbar(sc, ax=ax, fraction=0.046).set_label(TSNE_SCALES[key][0], fontsize=7)
             ax.set_title(label, fontsize=9)
             ax.set_xticks([])
             ax.set_yticks([])
         path = _save(fig, out / f"tsne_{_slug(env)}.png")
         caption = (f"t-SNE (seed {seed}, perplexity {perplexity:g}) of {len(z)} held-out state-action pairs of "
-                   f"{env}, coloured by each reward (own colour scale per panel, 2nd-98th percentile). "
-                   "Methods: the trial with the best first objective; adapted rewards averaged over seeds.")
+                   f"{env}. Top row: the true rewards, original and target (original + {weight:g} × style) on one "
+                   "colour scale, the style term on its own. Below: ψ0 and the adapted rewards on one shared scale "
+                   "of the learned reward (not comparable with the true rewards' units). Each range is the pooled "
+                   "2nd-98th percentile of its panels. Methods: the trial with the best first objective; adapted "
+                   "rewards averaged over seeds.")
         figs.append(Figure("tsne", path, f"t-SNE map of rewards: {env} (paper Fig. 2)", caption))
     return figs
 

@@ -301,13 +301,14 @@ def build_report(name: str, out_dir: str | Path, tracking_uri: str | None = None
     (out / "figures").mkdir(parents=True, exist_ok=True)
     rep = Report(data, out)
     done, obj = data.complete, data.objective
+    links = tables.RunLinks.of(data.tracking_uri, data.experiment_id)  # trial cells link to their MLflow run
     if done:
-        made = {"table_one": tables.table_one(done, obj), "epic": tables.epic_table(done, obj),
-                "pareto": tables.pareto_table(done, data.pareto, data.metric_names)
+        made = {"table_one": tables.table_one(done, obj, links), "epic": tables.epic_table(done, obj, links),
+                "pareto": tables.pareto_table(done, data.pareto, data.metric_names, links)
                 if len(data.metric_names) > 1 else None}
         rep.tables.update({k: v for k, v in made.items() if v is not None})
         rep.drawn = figures.draw_all(data, out / "figures")
-    unfinished = tables.unfinished_table(data.trials)
+    unfinished = tables.unfinished_table(data.trials, links)
     if unfinished is not None:
         rep.tables["unfinished"] = unfinished
     write_pages(rep)
@@ -350,6 +351,7 @@ STYLE = """body{font-family:system-ui,sans-serif;margin:2em auto;max-width:1200p
 table{border-collapse:collapse;margin:.5em 0 1.5em}th,td{border:1px solid #ccc;padding:3px 8px;font-size:13px}
 th{background:#f0f0f0}td.num,td.best,td.worst{text-align:right;font-variant-numeric:tabular-nums}
 td.best{background:#d8f3dc;font-weight:bold}td.worst{background:#fde2e1;font-style:italic}
+tr.ref td{background:#f4f6fb;color:#445}
 .caption,.meta,figcaption{color:#555;font-size:13px}.status{font-size:17px;font-weight:bold}
 .skip{color:#8a6d00}img{max-width:100%;border:1px solid #eee}figure{margin:1em 0}code{background:#f5f5f5}"""
 

@@ -15,7 +15,10 @@ from __future__ import annotations
 import html
 import math
 from dataclasses import dataclass, field
+from itertools import groupby
 from typing import Any, Callable, Iterable, Sequence
+from urllib.parse import quote, urlsplit, urlunsplit
+
 from orchestration import store_layout as layout
 
 # The paper's order of methods (FLoRA first, then the baselines); anything else follows alphabetically.
@@ -26,6 +29,10 @@ ONLINE_COLUMNS = (("eval/original_return", "original return"), ("eval/style_retu
                   ("eval/success_rate", "success rate"))
 ONLINE_METRICS = tuple(k for k, _ in ONLINE_COLUMNS)  # the online tier's metrics, step = env steps
 EPIC_KINDS = ("original", "target", "style")
+# Metrics defined relative to ψ0 (flora.rewards.evaluation.relative_to_psi0): ψ0's own row leaves them empty.
+RELATIVE = ("retention", "retention_raw", "style_gain", "style_gain_raw")
+PSI0_LABEL = "ψ0 (before)"
+LOCAL_UI = "http://127.0.0.1:5000"  # where `mlflow ui` serves by default
 
 
 @dataclass(frozen=True)
@@ -170,6 +177,51 @@ def _row_order(key: tuple) -> tuple:
 
 # ------------------------------------------------------------------------------------------------ table model
 @dataclass(frozen=True)
+class Link:
+    """A cell shown as ``text`` that links to ``url`` (a trial's MLflow run); each renderer writes its own link."""
+
+    text: str
+    url: str
+
+    def __str__(self) -> str:  # plain-text renderings show the text
+        return self.text
+
+
+@dataclass(frozen=True)
+class RunLinks:
+    """The MLflow UI's run pages, ``{base}/#/experiments/{id}/runs/{run id}``, and a caption note saying where."""
+
+    base: str
+    experiment_id: str
+    note: str
+
+    @classmethod
+    def of(cls, tracking_uri: str, experiment_id: str | None) -> "RunLinks | None":
+        """An http(s) server serves the UI itself; a sqlite/file/database store is browsed with ``mlflow ui``,
+        whose default address is the only one a static page can know. None for Databricks (other URLs)."""
+        parts = urlsplit(tracking_uri)
+        if not experiment_id or tracking_uri.startswith(("databricks", "uc:")):  # "databricks" has no "://"
+            return None
+        if parts.scheme in ("http", "https"):  # credentials are for the API client: no link carries them
+            base = urlunsplit((parts.scheme, parts.netloc.rpartition("@")[2], parts.path.rstrip("/"), "", ""))
+            return cls(base, experiment_id, f"Trial numbers link to their MLflow run at {base}.")
+        return cls(LOCAL_UI, experiment_id, f"Trial links open in `mlflow ui --backend-store-uri {tracking_uri}` "
+                                             f"(at its default address, {LOCAL_UI}).")
+
+    def url(self, run_id: str) -> str:
+        return f"{self.base}/#/experiments/{quote(self.experiment_id, safe='')}/runs/{quote(run_id, safe='')}"
+
+
+def trial_cell(t: Any, links: RunLinks | None) -> str | Link:
+    """``#7``, linked to the trial's run when the run pages are known."""
+    return Link(f"#{t.number}", links.url(t.run_id)) if links is not None and t.run_id else f"#{t.number}"
+
+
+def _with_note(caption: str, links: RunLinks | None) -> str:
+    return " ".join(p for p in (caption, links.note if links is not None else "") if p)
+
+
+@dataclass(frozen=True)
 class Column:
     key: str
     label: str
@@ -178,21 +230,25 @@ class Column:
 
 @dataclass
 class Table:
-    """A rendered-agnostic table: cells are ``str`` or :class:`Stat`. Highlights (best/worst per column)
-    are computed within blocks of rows sharing the ``block`` columns (task and budget: methods compete
-    under the same labelling budget on the same task; returns of different tasks are not comparable)."""
+    """A renderer-agnostic table: cells are ``str``, :class:`Stat` or :class:`Link`. Highlights (best/worst
+    per column) are computed within blocks of rows sharing the ``block`` columns (task and budget: methods
+    compete under the same labelling budget on the same task; returns of different tasks are not comparable).
+    ``reference`` rows (indices; ψ0 before adaptation) are shown for comparison and never highlighted: the
+    highlights rank the methods against each other, and a reference is not a contender."""
 
     title: str
     caption: str
     columns: list[Column]
     rows: list[dict[str, Any]]
     block: tuple[str, ...] = ()
+    reference: frozenset[int] = frozenset()
     marks: dict[tuple[int, str], str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         blocks: dict[tuple, list[int]] = {}
         for i, r in enumerate(self.rows):
-            blocks.setdefault(tuple(r.get(c) for c in self.block), []).append(i)
+            if i not in self.reference:
+                blocks.setdefault(tuple(r.get(c) for c in self.block), []).append(i)
         for col in self.columns:
             if col.better is None:
                 continue
@@ -218,6 +274,18 @@ class Table:
             return value.fmt()
         return "" if value is None else str(value)
 
+    def _markdown(self, value: Any) -> str:
+        if isinstance(value, Link):  # link text and URL escaped so neither can end the link (or the cell)
+            text = value.text.replace("[", "\\[").replace("]", "\\]").replace("|", "\\|")
+            url = value.url.replace(" ", "%20").replace("(", "%28").replace(")", "%29").replace("|", "%7C")
+            return f"[{text}]({url})"
+        return self._text(value).replace("|", "\\|")
+
+    def _html(self, value: Any) -> str:
+        if isinstance(value, Link):
+            return f'<a href="{html.escape(value.url, quote=True)}">{html.escape(value.text)}</a>'
+        return html.escape(self._text(value))
+
     def to_markdown(self) -> str:
         lines = [f"### {self.title}", "", self.caption, ""] if self.caption else [f"### {self.title}", ""]
         lines.append("| " + " | ".join(c.label for c in self.columns) + " |")
@@ -225,7 +293,7 @@ class Table:
         for i, r in enumerate(self.rows):
             cells = []
             for c in self.columns:
-                text = self._text(r.get(c.key)).replace("|", "\\|")
+                text = self._markdown(r.get(c.key))
                 mark = self.marks.get((i, c.key))
                 cells.append(f"**{text}**" if mark == "best" else f"_{text}_" if mark == "worst" else text)
             lines.append("| " + " | ".join(cells) + " |")
@@ -243,8 +311,8 @@ class Table:
             for c in self.columns:
                 mark = self.marks.get((i, c.key))
                 cls = f" class={mark}" if mark else (" class=num" if c.better else "")
-                tds.append(f"<td{cls}>{esc(self._text(r.get(c.key)))}</td>")
-            out.append("<tr>" + "".join(tds) + "</tr>")
+                tds.append(f"<td{cls}>{self._html(r.get(c.key))}</td>")
+            out.append(("<tr class=ref>" if i in self.reference else "<tr>") + "".join(tds) + "</tr>")
         out.append("</tbody></table>")
         return "\n".join(out)
 
@@ -258,43 +326,65 @@ def _present(trials: Sequence[Any], columns: Sequence[tuple[str, str]]) -> list[
     return [(k, label) for k, label in columns if any(t.stat(k).ok for t in trials)]
 
 
-def _cell_rows(trials: Sequence[Any], objective: tuple[str, str]):
+def _cell_rows(trials: Sequence[Any], objective: tuple[str, str], links: RunLinks | None = None):
     """(trial, row) per method x task x budget cell, in table order: the cell's best trial by the objective
     and the identifying columns every per-cell table starts with."""
     chosen = best_per(trials, cell_key, objective)
     for key in sorted(chosen, key=_row_order):
         t = chosen[key]
         yield t, {"task": t.env, "budget": t.budget, "method": t.method, "config": t.config_label(),
-                  "trial": f"#{t.number}"}
+                  "trial": trial_cell(t, links)}
 
 
-def table_one(trials: Sequence[Any], objective: tuple[str, str]) -> Table | None:
+def table_one(trials: Sequence[Any], objective: tuple[str, str], links: RunLinks | None = None) -> Table | None:
     """Table I: method × task × budget, original and style results (offline accuracies and retention,
-    online returns), the chosen config per cell. None when no trial has any of these metrics."""
+    online returns), the chosen config per cell; first in each task × budget block, ψ0 before adaptation
+    (a reference row). None when no trial has any of these metrics."""
     metrics = _present(trials, OFFLINE_COLUMNS) + _present(trials, ONLINE_COLUMNS)
     if not metrics:
         return None
-    rows = []
-    for t, row in _cell_rows(trials, objective):
-        row["seeds"] = max(t.stat(m).n for m, _ in metrics)
-        row.update({m: t.stat(m) for m, _ in metrics})
-        rows.append(row)
+    rows: list[dict[str, Any]] = []
+    reference, mixed = set(), []
+    for (env, budget), block in groupby(_cell_rows(trials, objective, links), key=lambda tr: (tr[0].env, tr[0].budget)):
+        members = list(block)
+        psi0: dict[str, Stat] = {}
+        for m, _ in metrics:  # ψ0's own results, from the first shown trial that has each (none relative to ψ0)
+            stats = [s for t, _ in members for s in [t.stat(m, psi0=True)] if s.ok and m not in RELATIVE]
+            if stats:
+                psi0[m] = stats[0]
+                if any(not math.isclose(s.mean, stats[0].mean, rel_tol=1e-6, abs_tol=1e-9) for s in stats):
+                    mixed.append(f"{env} at budget {budget}")  # a sweep that varies ψ0 itself
+        if psi0:
+            reference.add(len(rows))
+            rows.append({"task": env, "budget": budget, "method": PSI0_LABEL, "config": "", "trial": "", "seeds": "",
+                         **psi0})
+        for t, row in members:
+            row["seeds"] = max(t.stat(m).n for m, _ in metrics)
+            row.update({m: t.stat(m) for m, _ in metrics})
+            rows.append(row)
     cols = [Column("task", "task"), Column("budget", "budget"), Column("method", "method"),
             Column("config", "config"), Column("trial", "trial"), Column("seeds", "seeds")]
     cols += [Column(m, label, "max") for m, label in metrics]  # accuracies, retention and returns: higher is better
     caption = (f"{HIGHLIGHT_NOTE} Where a cell has several trials, the one with the best mean "
                f"{objective[0]} ({objective[1]}) is shown.")
-    return Table("Table I: methods × tasks × budgets", caption, cols, rows, block=("task", "budget"))
+    if reference:
+        caption += (f" The {PSI0_LABEL} row of a block is the pretrained reward ψ0 before any adaptation (one model "
+                    "per task, read from the block's trials): a reference, never highlighted, with empty retention "
+                    "and style-gain cells (they are measured relative to ψ0).")
+    if mixed:
+        caption += f" The trials disagree on ψ0 for {', '.join(dict.fromkeys(mixed))}: the row shows the first method's."
+    return Table("Table I: methods × tasks × budgets", _with_note(caption, links), cols, rows,
+                 block=("task", "budget"), reference=frozenset(reference))
 
 
-def epic_table(trials: Sequence[Any], objective: tuple[str, str]) -> Table | None:
+def epic_table(trials: Sequence[Any], objective: tuple[str, str], links: RunLinks | None = None) -> Table | None:
     """EPIC distance of ψ0 and of the adapted reward to the original, target and style rewards
     (lower = closer), for the trials of Table I. None without EPIC metrics."""
     kinds = [k for k in EPIC_KINDS if any(t.stat(f"epic/{k}").ok for t in trials)]
     if not kinds:
         return None
     rows = []
-    for t, row in _cell_rows(trials, objective):
+    for t, row in _cell_rows(trials, objective, links):
         for k in kinds:
             row[f"psi0/{k}"] = t.stat(f"epic/{k}", psi0=True)
             row[f"adapted/{k}"] = t.stat(f"epic/{k}")
@@ -306,10 +396,11 @@ def epic_table(trials: Sequence[Any], objective: tuple[str, str]) -> Table | Non
     caption = ("EPIC pseudometric (0 = equivalent rewards, 1 = opposite) between a learned reward and the "
                "ground-truth original, target (original + style) and style rewards, on held-out transitions. "
                + HIGHLIGHT_NOTE.replace("Best", "Best (lowest)"))
-    return Table("EPIC distances: ψ0 vs adapted", caption, cols, rows, block=("task", "budget"))
+    return Table("EPIC distances: ψ0 vs adapted", _with_note(caption, links), cols, rows, block=("task", "budget"))
 
 
-def pareto_table(trials: Sequence[Any], pareto: set[int], metric_names: Sequence[str]) -> Table | None:
+def pareto_table(trials: Sequence[Any], pareto: set[int], metric_names: Sequence[str],
+                 links: RunLinks | None = None) -> Table | None:
     """The Pareto set: one row per member, with its objectives."""
     members = sorted((t for t in trials if t.number in pareto), key=lambda t: t.number)
     if not members:
@@ -317,20 +408,21 @@ def pareto_table(trials: Sequence[Any], pareto: set[int], metric_names: Sequence
     cols = [Column("trial", "trial"), Column("task", "task"), Column("method", "method"),
             Column("budget", "budget"), Column("config", "config")]
     cols += [Column(m, m) for m in metric_names]
-    rows = [{"trial": f"#{t.number}", "task": t.env, "method": t.method, "budget": t.budget,
+    rows = [{"trial": trial_cell(t, links), "task": t.env, "method": t.method, "budget": t.budget,
              "config": t.config_label(), **{m: t.stat(m) for m in metric_names}} for t in members]
-    return Table("Pareto set", "Non-dominated trials over the sweep's objectives (mean ± s.e. over seeds).",
-                 cols, rows)
+    caption = "Non-dominated trials over the sweep's objectives (mean ± s.e. over seeds)."
+    return Table("Pareto set", _with_note(caption, links), cols, rows)
 
 
-def unfinished_table(trials: Sequence[Any]) -> Table | None:
-    """Trials whose run did not complete: state and error, so a partial sweep says what is missing."""
+def unfinished_table(trials: Sequence[Any], links: RunLinks | None = None) -> Table | None:
+    """Trials whose run did not complete: state and error, so a partial sweep says what is missing (the
+    linked run has the rest of the error)."""
     retried = {number(t.tags.get("retry_of"), int): t.number for t in trials if t.tags.get("retry_of")}
-    rows = [{"trial": f"#{t.number}", "run": t.name, "state": t.state, "error": t.error,
+    rows = [{"trial": trial_cell(t, links), "run": t.name, "state": t.state, "error": t.error,
              "retry": f"#{retried[t.number]}" if t.number in retried else ""}
             for t in sorted(trials, key=lambda t: t.number) if t.state != "COMPLETE"]
     if not rows:
         return None
     cols = [Column("trial", "trial"), Column("run", "run"), Column("state", "state"), Column("error", "error"),
             Column("retry", "retried as")]
-    return Table("Trials that did not complete", "", cols, rows)
+    return Table("Trials that did not complete", _with_note("", links), cols, rows)

@@ -82,6 +82,11 @@ class RewardLearner(Protocol):
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None: ...
 
+    def reward_state(self) -> dict[str, np.ndarray]:
+        """ψ as plain ensemble weights (``members.{m}.{j}.weight|bias``: ψ0 with the adapter's delta added), a
+        reward that loads and scores without the adapter (``flora.rewards.checkpoint.save_ensemble_state``)."""
+        ...
+
     def resume(self, state: Mapping[str, np.ndarray], labelled: Preferences | None) -> None:
         """Continue a checkpointed trial: adapter state and the labelled set so far."""
         ...

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from flora import cache, pretrain
-from flora.config import TrialConfig, to_dict
+from flora.config import TrialConfig, to_dict, trial_config
 from flora.envs import registry
 from flora.loop import BankPairs, PreferenceLoop, round_sizes
 from flora.metrics import MetricSink, NullSink
@@ -232,11 +232,40 @@ class TrialCoordinator:
             "labels_used": int(oracle.used),
             "setup_s": t_setup,
             "wall_s": time.perf_counter() - t0,
+            # the adapted reward itself (numpy, not JSON): whoever keeps results stores it as a checkpoint
+            # (sweeps: an MLflow artifact; flora adapt --save-reward) and drops it from the JSON record
+            REWARD_STATE: learner.reward_state(),
         }
         self.sink.log({f"final/{k}": float(v) for k, v in metrics.items()}, step=int(oracle.used))
         self.roles.release(learner)
         self.roles.release(oracle)
         return result
+
+
+REWARD_STATE = "reward_state"  # the result key of the adapted reward's weights (flora.roles.RewardLearner)
+
+
+def split_reward_state(result: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """(the JSON-able record, the adapted reward's weights or None) of a trial result."""
+    record = {k: v for k, v in result.items() if k != REWARD_STATE}
+    return record, result.get(REWARD_STATE)
+
+
+def save_adapted_reward(directory: str | Path, result: dict[str, Any]) -> Path:
+    """A trial result's adapted reward as a flora checkpoint in ``directory`` (loads as ``psi0.path`` or with
+    ``flora reward score --psi0``), its provenance naming the method, the config and ψ0 by path and content hash."""
+    from flora.rewards.checkpoint import save_ensemble_state
+    from flora.rewards.identity import psi0_digest, resolve_psi0
+
+    state = result[REWARD_STATE]
+    cfg = trial_config(result["config"])
+    spec = registry.spec(cfg.env.name)
+    psi0 = str(result.get("psi0", {}).get("path") or "")
+    provenance = {"source": "flora trial (adapted reward)", "method": result.get("method"), "seed": cfg.seed,
+                  "style": result.get("style"), "psi0": psi0,
+                  "psi0_sha256": psi0_digest(resolve_psi0(psi0)) if psi0 else "", "config": result["config"]}
+    return save_ensemble_state(directory, state, env=spec.name, obs_dim=spec.obs_dim, act_dim=spec.act_dim,
+                               reward_cfg=cfg.reward, provenance=provenance)
 
 
 def run_offline_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,

@@ -28,7 +28,7 @@ def version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     from dashboards.cli import add_report_parser
     from dashboards.runs import add_runs_parser
-    from flora_cli import keys, offline, online
+    from flora_cli import keys, offline, online, render
     from sweeps.cli import add_sweep_parser
 
     p = argparse.ArgumentParser(prog="flora", description="Preference-based reward adaptation (FLoRA) and its "
@@ -41,6 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_report_parser(sub)
     add_runs_parser(sub)
     keys.add_parsers(sub)
+    render.add_parsers(sub)
     return p
 
 

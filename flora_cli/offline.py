@@ -112,6 +112,8 @@ def cmd_adapt(args: argparse.Namespace) -> int:
 
     if args.json:
         check_output(args.json, "--json")
+    if args.save_reward:
+        check_output(args.save_reward, "--save-reward", "dir")
     check_psi0(cfg)  # a named ψ0 must be this trial's (env, input layout, architecture) before any work
 
     if args.executor == "ray":
@@ -132,8 +134,13 @@ def cmd_adapt(args: argparse.Namespace) -> int:
     for row in result["alpha_dial"]:
         print(f"  scale x{row['scale']:<5g} pref_acc/original {row['pref_acc/original']:.3f}  "
               f"pref_acc/target {row['pref_acc/target']:.3f}")
+    from flora.trial import save_adapted_reward, split_reward_state
+
+    if args.save_reward:
+        build_dir(Path(args.save_reward), lambda tmp: save_adapted_reward(tmp, result))
+        print(f"  adapted reward written to {args.save_reward} (use it as psi0.path or with flora reward score)")
     if args.json:
-        write_json(Path(args.json), result)
+        write_json(Path(args.json), split_reward_state(result)[0])
     return 0
 
 
@@ -233,6 +240,8 @@ def add_parsers(sub: Any) -> None:
     ad.add_argument("--executor", choices=["inline", "ray"], default="inline",
                     help="inline (default: in this process) or ray (the trial's roles as Ray actors)")
     ad.add_argument("--json", help="write the full result here")
+    ad.add_argument("--save-reward", dest="save_reward", metavar="DIR",
+                    help="write the adapted reward (ψ0 with the adapter merged in) as a flora checkpoint here")
     ad.set_defaults(func=cmd_adapt)
 
     demo = sub.add_parser("demo", help="the quickstart sweep (README's main job)")

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
 from flora.config import parse_sets
 from flora.errors import ConfigError
-from flora.files import check_output, write_json, write_text
+from flora.files import build_dir, check_output, write_json, write_text
 from flora.safe_yaml import read_mapping
 
 
@@ -66,8 +67,15 @@ def run_train(cfg, out: Path, resume: bool, executor: str = "inline") -> dict[st
         out.mkdir(parents=True, exist_ok=True)
         with JsonlSink(out / "metrics.jsonl") as sink:
             result = run_online_trial(cfg, sink=sink, progress=True, run_dir=out, resume=resume)
-    write_json(out / "result.json", result)
-    return result
+    from flora.trial import save_adapted_reward, split_reward_state
+
+    record, reward = split_reward_state(result)
+    if reward is not None:  # the learned reward SAC trained on, next to the run (psi0.path / flora reward score)
+        if (out / "reward").exists():
+            shutil.rmtree(out / "reward")
+        build_dir(out / "reward", lambda tmp: save_adapted_reward(tmp, result))
+    write_json(out / "result.json", record)
+    return record
 
 
 def cmd_train(args: argparse.Namespace) -> int:

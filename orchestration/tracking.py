@@ -361,6 +361,24 @@ class Tracker:
         with self.timed():
             self.client.log_text(run_id, text, name)
 
+    def log_reward(self, run_id: str, result: Mapping[str, Any], path: str) -> None:
+        """A trial result's adapted reward as a flora checkpoint under artifact ``path``, written and uploaded on
+        the background writer (the result is not used by anyone else afterwards)."""
+        import shutil
+        import tempfile
+
+        from flora.trial import save_adapted_reward
+
+        def upload() -> None:
+            folder = Path(tempfile.mkdtemp(prefix="flora-reward-"))
+            try:
+                save_adapted_reward(folder / "ckpt", dict(result))
+                self.client.log_artifacts(run_id, str(folder / "ckpt"), path)
+            finally:
+                shutil.rmtree(folder, ignore_errors=True)
+
+        self.defer(upload)
+
     def log_dict(self, run_id: str, data: Mapping[str, Any], name: str, background: bool = False) -> None:
         if background:
             self.defer(self.client.log_dict, run_id, dict(data), name)

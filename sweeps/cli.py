@@ -93,7 +93,8 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     """Validate, then create-or-resume and run the sweep; print the best trials and dashboard commands."""
     from sweeps.preflight import check_stores
     from sweeps.resume import DEFAULT_STORAGE, DEFAULT_TRACKING_URI, resolve_url
-    from sweeps.spec import load_spec, smoke
+    from sweeps.smoke import smoke
+    from sweeps.spec import load_spec
 
     try:  # everything up to here touches no storage, so a bad spec writes nothing
         from flora.config import parse_sets

@@ -38,6 +38,7 @@ from orchestration.tracking import FAILED, FINISHED, KILLED, Tracker, experiment
 from sweeps import recovery, resume
 from sweeps.report import StepMeans, SweepResult, aggregate, best_rows, dial_series, log_parent_summary, nondominated
 from sweeps.space import distributions, effective_key, resolve
+from flora.trial import split_reward_state
 from orchestration import store_layout as layout
 
 if TYPE_CHECKING:
@@ -329,11 +330,14 @@ class SweepController:
             return  # a replicate of a trial already told FAIL
         live.outstanding.discard(o.key)
         if o.ok:
-            live.results[o.key] = o.result
+            record, reward = split_reward_state(o.result)
+            live.results[o.key] = record
+            seed = o.key.rsplit('/s', 1)[1]
             # Each replicate's full result as artifact results/seed<k>.json: per-seed statistics for
             # dashboards/report.py (flora report), which reads nothing but MLflow and Optuna.
-            self.tracker.log_dict(live.run_id, o.result, f"results/seed{o.key.rsplit('/s', 1)[1]}.json",
-                                  background=True)
+            self.tracker.log_dict(live.run_id, record, f"results/seed{seed}.json", background=True)
+            if reward is not None:  # the adapted reward, loadable as runs:/<run>/reward/seed<k> (psi0.path, score)
+                self.tracker.log_reward(live.run_id, o.result, f"reward/seed{seed}")
         elif o.pruned:
             live.stop = live.stop or "pruned"
         else:

@@ -18,20 +18,21 @@ The YAML is W&B-shaped and maps onto Optuna (docs/reference-notes.md, 'Sweep YAM
     storage: ${FLORA_OPTUNA_STORAGE:-sqlite:///.flora/optuna.db}
     tracking_uri: sqlite:///mlflow.db
 
-Validation happens in two layers: a pydantic v2 schema (``extra="forbid"``) for shape and types, then
-semantic checks, including building a TrialConfig for the base and for each parameter's bounds and
-choices (so ``adapter.rankk`` or ``query.budget: {min: 0}`` fail with their dotted key). Every error
-is a :class:`~sweeps.space.SpecError` whose key is the spec path (``parameters.adapter.rank.values[1]``).
+Validation happens in layers: W&B keys without an Optuna counterpart are refused naming their equivalent
+(:mod:`sweeps.wandb_habits`); a pydantic v2 schema (``extra="forbid"``, flora's one schema system,
+:mod:`flora.validation`) checks shape and types; then semantic checks here and in :mod:`sweeps.checks`, which
+builds a TrialConfig for the base and for each parameter's bounds and choices (so ``adapter.rankk`` or
+``query.budget: {min: 0}`` fail with their dotted key). Every error is a :class:`~sweeps.space.SpecError` whose
+key is the spec path (``parameters.adapter.rank.values[1]``). ``--smoke`` shrinking lives in :mod:`sweeps.smoke`.
 """
 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import os
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Mapping, cast, get_args
 
@@ -40,8 +41,10 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt, StrictStr, Validat
 from flora.errors import ConfigError
 from flora.validation import dotted, error_message
 from orchestration.store_layout import study_name
+from sweeps.checks import check_cases, check_trial_configs
 from sweeps.limits import SEED_MAX, check_size, replicate_seeds
-from sweeps.space import Dimension, SpecError, grid_size, parse_space, resolve, searched
+from sweeps.space import Dimension, SpecError, grid_size, parse_space, searched
+from sweeps.wandb_habits import refuse_wandb_habits
 
 Sampler = Literal["tpe", "gp", "nsga2", "random", "grid", "bruteforce"]
 SAMPLERS = get_args(Sampler)
@@ -59,38 +62,9 @@ OFFLINE_ROUND_METRICS = ("reward/loss", "reward/train_acc", "reward/steps", "rew
                          "surf/pseudo_frac", "surf/pseudo_loss", "cotrain/orig_loss", "cotrain/orig_acc")
 ONLINE_ROUND_METRICS = (*ONLINE_METRICS[:-3], *OFFLINE_ROUND_METRICS, "train/original_return", "train/style_return",
                         "train/episode", "sac/critic_loss", "sac/actor_loss", "sac/alpha", "sac/entropy", "sac/q")
-# W&B sweep keys that Optuna has no counterpart for under that name: each is refused with what to use instead
-# (W&B sweep configuration reference: docs.wandb.ai/guides/sweeps/sweep-config-keys).
-_TRIALS_ARE_FLORAS = ("flora runs the trials itself (flora adapt for mode offline, flora train for online, on the "
-                      "spec's base); remove it")
-_RUNS_GO_TO_MLFLOW = ("trials are MLflow runs in the experiment flora/<env>/<name>; say where with tracking_uri (or "
-                      "MLFLOW_TRACKING_URI) and remove it")
-WANDB_KEYS = {
-    "program": _TRIALS_ARE_FLORAS, "command": _TRIALS_ARE_FLORAS,
-    "project": _RUNS_GO_TO_MLFLOW, "entity": _RUNS_GO_TO_MLFLOW,
-    "metric.target": "a sweep ends at run_cap; there is no stop-at-target value: remove target",
-    "early_terminate.s": "Optuna's HyperbandPruner derives its brackets from min_iter, max_iter and eta: remove s",
-    "early_terminate.strict": "Optuna's pruners have no strict mode; remove it (a larger eta prunes harder)",
-}
-WANDB_METHODS = {"bayes": "W&B's bayes is a Gaussian-process search: use method: gp (Optuna's GPSampler) or tpe"}
 # Keys left out of the spec hash: changing them does not change what a trial computes, so a resumed
 # sweep may raise run_cap, move storage or change concurrency without --force.
 UNHASHED = ("description", "run_cap", "max_concurrency", "max_retries", "storage", "tracking_uri")
-# --smoke: tiny sizes (the issue's probe trial); searched size parameters become these constants.
-# SURF's iteration factor and pool shrink too: at its authors' sizes one SURF trial takes minutes.
-_SMOKE_SURF = {"scheme.surf.iter_factor": 20, "scheme.surf.unlabelled_ratio": 2}
-# bank and ψ0 large enough that ψ0 orders held-out original-reward pairs above chance (retention, the usual
-# objective, is undefined otherwise): 10k steps hold out two episodes; measured ψ0 pref_acc/original with 100 labels
-# 0.79 walker, 0.64 cheetah, where 3k steps and 50 labels gave 0.42 and 0.60
-SMOKE_SIZES = {"bank.steps": 10_000, "psi0.queries": 100, "query.budget": 20, "query.rounds": 2, "eval.pairs": 100,
-               "eval.epic_transitions": 100, **_SMOKE_SURF}
-# --smoke for online sweeps: a few thousand env steps, two feedback rounds, two eval episodes.
-ONLINE_SMOKE_SIZES = {"online.steps": 3000, "online.seed_steps": 500, "online.unsup_steps": 500,
-                      "online.feedback_every": 0, "online.eval_every": 1000, "online.eval_episodes": 2,
-                      "query.budget": 10, "query.rounds": 2, "psi0.online_steps": 2000, "psi0.queries": 10,
-                      "agent.preset": "cpu", "agent.hidden": 64, "agent.batch": 64, "bank.steps": 3000,
-                      "eval.pairs": 100, "eval.epic_transitions": 100, **_SMOKE_SURF}
-_COMBO_LIMIT = 512  # check every combination of bounds when there are at most this many
 
 
 class _Strict(BaseModel):
@@ -275,30 +249,11 @@ def expand_env(value: str | None, key: str) -> str | None:
     return _ENV.sub(sub, value) or None
 
 
-def _refuse_wandb_habits(data: Mapping) -> None:
-    """W&B-shaped keys flora does not take, each named with its equivalent (before the schema calls it unknown)."""
-    sections = {"": data, **{k: data[k] for k in ("metric", "early_terminate") if isinstance(data.get(k), Mapping)}}
-    for where, section in sections.items():
-        for key in section:
-            path = f"{where}.{key}" if where else str(key)
-            if path in WANDB_KEYS:
-                raise SpecError(path, WANDB_KEYS[path])
-    if isinstance(data.get("method"), str) and data["method"] in WANDB_METHODS:
-        raise SpecError("method", WANDB_METHODS[data["method"]])
-    if isinstance(data.get("parameters"), Mapping):
-        from sweeps.space import flatten_parameters
-
-        for _name, (path, definition) in flatten_parameters(data["parameters"]).items():
-            if isinstance(definition, Mapping) and "probabilities" in definition:
-                raise SpecError(f"{path}.probabilities", "Optuna samples categorical values uniformly and has no "
-                                                         "weighted choice: remove probabilities")
-
-
 def parse_spec(data: Any) -> Sweep:
     """Validate a spec dict (parsed YAML). Raises SpecError naming the key path."""
     if not isinstance(data, Mapping):
         raise SpecError("", f"a sweep spec is a mapping at the top level, got {type(data).__name__}")
-    _refuse_wandb_habits(data)
+    refuse_wandb_habits(data)
     try:
         m = SpecModel.model_validate(data)
     except ValidationError as exc:
@@ -367,163 +322,9 @@ def parse_spec(data: Any) -> Sweep:
     elif run_cap is None:
         raise SpecError("run_cap", f"required for method {m.method} (only grid/bruteforce default to the grid size)")
 
-    cases = _check_cases(m.cases or {}, dims)
+    cases = check_cases(m.cases or {}, dims)
     sweep = Sweep(m.name, m.description, m.mode, m.method, m.seed, tuple(objectives), tuple(dims), base, seeds,
                   run_cap, m.max_concurrency, m.max_retries, et, expand_env(m.storage, "storage"),
                   expand_env(m.tracking_uri, "tracking_uri"), dict(data), cases)
     check_trial_configs(sweep, from_resources=m.resources is not None)
     return sweep
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# TrialConfig checks: the base, then every bound/choice, then (when few) every combination of bounds
-
-def _build(base: Mapping, dims, params: Mapping, seed, cases=None) -> None:
-    from flora.config import trial_config
-
-    trial_config(resolve(base, list(dims), params, seed, cases))
-
-
-def _check_cases(cases: Mapping, dims) -> dict:
-    """``cases`` name parameters, values those parameters take, and TrialConfig keys; see apply_cases."""
-    by_name = {d.name: d for d in dims}
-    for key, table in cases.items():
-        path = f"cases.{key}"
-        d = by_name.get(key)
-        if d is None:
-            raise SpecError(path, f"{key!r} is not a parameter of this spec; cases give per-value settings of one of "
-                                  f"{sorted(by_name)}")
-        values = list(d.choices) if d.kind == "categorical" else [d.value] if d.kind == "constant" else None
-        if values is None:
-            raise SpecError(path, f"{key!r} is continuous; cases need a parameter with values")
-        if not isinstance(table, Mapping):
-            raise SpecError(path, f"expected a mapping of {key} values to settings, got {table!r}")
-        for value, settings in table.items():
-            vpath = f"{path}.{value}"
-            if value not in values:
-                raise SpecError(vpath, f"{value!r} is not one of the values of {key}: {values}")
-            if not isinstance(settings, Mapping):
-                raise SpecError(vpath, f"expected a mapping of dotted TrialConfig keys to values, got {settings!r}")
-            for dotted, setting in settings.items():
-                _check_key(str(dotted), f"{vpath}.{dotted}")
-                target = by_name.get(dotted)
-                if isinstance(setting, Mapping):
-                    if target is None or target.kind != "categorical":
-                        raise SpecError(f"{vpath}.{dotted}", f"a mapping translates the symbolic values of a searched "
-                                                             f"parameter, but {dotted!r} is not one with values")
-                    if set(setting) != set(target.choices):
-                        raise SpecError(f"{vpath}.{dotted}", f"maps {sorted(map(str, setting))}; {dotted} takes "
-                                                             f"{list(target.choices)}")
-                elif target is not None and target.searched:
-                    raise SpecError(f"{vpath}.{dotted}", f"{dotted!r} is searched; a case may translate its values "
-                                                         "(a mapping) but not replace them")
-    return {k: dict(v) for k, v in cases.items()}
-
-
-def check_trial_configs(sweep: Sweep, from_resources: bool = False) -> None:
-    """Raise SpecError if the base or any parameter bound yields an invalid TrialConfig."""
-    seed = sweep.seeds[0]
-    consts = [d for d in sweep.dims if not d.searched]
-    srch = searched(list(sweep.dims))
-    try:
-        _build(sweep.base, consts, {}, seed, sweep.cases) if sweep.cases else _build(sweep.base, [], {}, seed)
-    except ConfigError as exc:
-        section = "resources" if from_resources and exc.key.startswith("resources.") else "base"
-        raise SpecError(f"{section}.{exc.key}", str(exc).removeprefix(f"{exc.key}: ")) from None
-    for d in consts + srch:  # each definition alone, the others at their base values
-        _check_key(d.name, _dim_path(sweep, d))
-        for suffix, value in d.probes():
-            params = {} if not d.searched else {d.name: value}
-            try:
-                if sweep.cases:
-                    # a searched value checked with the other searched parameters at their first values, so
-                    # that symbolic values (translated by cases) are always resolved; a range's first value
-                    # is its low end (its grid is never built: an int range may hold 10^12 values)
-                    # (constant and categorical dimensions always have grid values)
-                    others = {o.name: o.low if o.kind in ("int", "float") else cast(list, o.grid_values())[0]
-                              for o in srch if o is not d}
-                    _build(sweep.base, consts, {**others, **params}, seed, sweep.cases)
-                else:
-                    _build(sweep.base, consts if d.searched else [d], params, seed)
-            except ConfigError as exc:
-                path = _dim_path(sweep, d)
-                raise SpecError(f"{path}.{suffix}", _why(exc, d.name, value)) from None
-    probes = [list(d.probes()) for d in srch]
-    if len(srch) >= 2 and _count(probes) <= _COMBO_LIMIT:
-        for combo in itertools.product(*probes):
-            params = {d.name: v for d, (_, v) in zip(srch, combo)}
-            try:
-                _build(sweep.base, consts, params, seed, sweep.cases)
-            except ConfigError as exc:
-                culprit = next((d for d in srch if d.name == exc.key), srch[0])
-                raise SpecError(_dim_path(sweep, culprit), f"the combination {params} is invalid: {exc}") from None
-
-
-def _check_key(dotted: str, path: str) -> None:
-    """``dotted`` must name a TrialConfig leaf field (not a section, not a typo)."""
-    import dataclasses
-    import typing
-
-    from flora.config import TrialConfig
-
-    cls: Any = TrialConfig
-    parts = dotted.split(".")
-    for i, part in enumerate(parts):
-        if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
-            raise SpecError(path, f"{'.'.join(parts[:i])} is not a config section, so {dotted!r} does not exist")
-        hints = typing.get_type_hints(cls)
-        if part not in hints:
-            where = ".".join(parts[:i]) or "the top level"
-            raise SpecError(path, f"{dotted!r} is not a TrialConfig key: {where} has {sorted(hints)}")
-        cls = hints[part]
-    if dataclasses.is_dataclass(cls):
-        raise SpecError(path, f"{dotted!r} is a config section; sweep one of its keys, e.g. {dotted}.<key>")
-
-
-def _count(probes: list[list]) -> int:
-    n = 1
-    for p in probes:
-        n *= len(p)
-    return n
-
-
-def _dim_path(sweep: Sweep, d: Dimension) -> str:
-    """The spec path the user wrote for ``d`` (dotted, or nested)."""
-    from sweeps.space import flatten_parameters
-
-    return flatten_parameters(sweep.raw["parameters"])[d.name][0]
-
-
-def _why(exc: ConfigError, name: str, value: Any) -> str:
-    if exc.key == name:
-        return str(exc)
-    return f"with {name}={value!r}, {exc}"
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# --smoke
-
-def smoke(sweep: Sweep) -> Sweep:
-    """The same sweep shrunk to 2 tiny trials (CI runs every bundled spec so): study ``<name>-smoke``, one seed,
-    run_cap 2, tiny bank/ψ0/budget/eval sizes; searched size parameters become those constants."""
-    sizes = ONLINE_SMOKE_SIZES if sweep.mode == "online" else SMOKE_SIZES
-    dims = []
-    for d in sweep.dims:
-        if d.name in sizes:
-            dims.append(Dimension(d.name, "constant", value=sizes[d.name], where={"value": "value"}))
-        else:
-            dims.append(d)
-    if not searched(dims):  # keep something to sample: the first searched dimension, as it was
-        first = next(d for d in sweep.dims if d.searched)
-        dims = [first if d.name == first.name else d for d in dims]
-    base = resolve(sweep.base, [], {k: v for k, v in sizes.items() if k not in {d.name for d in dims if d.searched}})
-    raw = {**sweep.raw, "name": f"{sweep.name}-smoke"}
-    # smoke sizes win over a case's sizes; symbolic values of a parameter that smoke made constant go too
-    cases = {k: {v: {dk: dv for dk, dv in st.items() if dk not in sizes} for v, st in t.items()}
-             for k, t in sweep.cases.items() if k not in sizes}
-    out = replace(sweep, name=f"{sweep.name}-smoke", dims=tuple(dims), base=base, seeds=sweep.seeds[:1],
-                  run_cap=2, max_concurrency=min(sweep.max_concurrency, 2), raw=raw, cases=cases)
-    if sweep.method in ("grid", "bruteforce"):
-        out = replace(out, run_cap=min(2, grid_size(list(dims)) or 2))
-    check_trial_configs(out)
-    return out

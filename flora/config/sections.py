@@ -68,8 +68,9 @@ class Psi0Config:
     """The pretrained reward ψ0. ``path`` '' = pretrain one on the bank (cached by content hash)."""
 
     path: str = Field(default="", description=(
-        "a flora checkpoint dir, or a folder of reference `*_reward_model_{i}.pt` files; '' = pretrain on the bank;"
-        " online trials also take 'scratch' (a fresh ensemble: PEBBLE from scratch, full adapter only)"))
+        "a flora checkpoint dir, a bundled name (authors/walker), an MLflow artifact URI (runs:/RUN_ID/reward/seed0: "
+        "a sweep trial's adapted reward) or a folder of reference `*_reward_model_{i}.pt` files; '' = pretrain on "
+        "the bank; online trials also take 'scratch' (a fresh ensemble: PEBBLE from scratch, full adapter only)"))
     queries: Int = Field(default=500, gt=0, description="original-reward preferences that pretrain ψ0 (kept as D_orig)")
     online_steps: Int = Field(default=100_000, gt=0, description=(
         "env steps of the PEBBLE run that pretrains ψ0 for online trials"))

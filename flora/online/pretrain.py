@@ -77,6 +77,9 @@ def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = Non
         meta = {"env": spec.name, "source": "replay buffer of flora pretrain --online", "steps": pcfg.online.steps,
                 "seed": pcfg.seed, "policy": "sac"}
         SegmentBank.from_trajectories(saved["trajs"], meta).save(out / "bank.npz")
+    from flora.trial import split_reward_state
+
+    result = split_reward_state(result)[0]  # ψ0's weights are saved above, as the checkpoint itself
     (out / "pretrain.json").write_text(json.dumps(result, default=float))
     return result
 

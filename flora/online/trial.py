@@ -382,6 +382,10 @@ class OnlineTrial:
         result["psi0"] = {"path": self.psi0_dir}
         if self.learned and self.psi0_dir:
             result["psi0"]["metrics"] = self._psi0_scores
+        if self.learner is not None:
+            from flora.trial import REWARD_STATE
+
+            result[REWARD_STATE] = self.learner.reward_state()  # numpy: stored as a checkpoint, not as JSON
         for role in [self.learner, self.oracle, self.workers]:
             if role is not None:
                 self.roles.release(role)

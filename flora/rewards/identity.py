@@ -68,11 +68,61 @@ def bundled_dir(name: str) -> Path:
     return directory
 
 
+ARTIFACT_SCHEMES = ("runs:/", "mlflow-artifacts:/", "models:/")
+
+
+def download_artifact(uri: str) -> Path:
+    """An MLflow artifact folder (``runs:/RUN_ID/reward/seed0``, what sweeps log for each trial's adapted reward) on
+    disk: downloaded once into the flora cache (keyed by the URI and the tracking URI that resolves it), then
+    checked like any folder. Needs the ``sweeps`` extra (mlflow); the tracking URI is ``$MLFLOW_TRACKING_URI``."""
+    import hashlib
+    import os
+
+    from flora import cache
+    from flora.files import build_dir
+
+    try:
+        import mlflow.artifacts
+    except ModuleNotFoundError:
+        raise ConfigError("psi0.path", f"{uri} is an MLflow artifact URI, which needs mlflow: "
+                                       "pip install 'flora-rl[sweeps]'") from None
+    tracking = os.environ.get("MLFLOW_TRACKING_URI", "")
+    key = hashlib.sha256(f"{tracking}\n{uri}".encode()).hexdigest()[:24]
+    target = cache.cache_root() / "mlflow-artifacts" / key
+
+    def fetch(tmp: Path) -> None:
+        try:
+            mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(tmp))
+        except Exception as exc:  # noqa: BLE001 - MLflow raises its own, many kinds: one line naming the URI
+            raise DataError(f"psi0.path: cannot download {uri} (tracking URI {tracking or 'the default'}): "
+                            f"{str(exc).splitlines()[0][:300]}") from None
+
+    if not target.is_dir():
+        build_dir(target, fetch)  # atomic: a failed or interrupted download leaves nothing behind
+    inner = [p for p in target.iterdir()]
+    # download_artifacts puts the artifact folder itself inside dst_path
+    return inner[0] if len(inner) == 1 and inner[0].is_dir() else target
+
+
+def psi0_digest(directory: Path) -> str:
+    """Content hash of a ψ0 folder's weight files (manifest and D_orig left out): what an adapted reward records
+    as the ψ0 it was trained on."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted(p for p in directory.iterdir() if p.is_file() and p.name not in ("manifest.json", "d_orig.npz")):
+        h.update(f"{f.name}:{file_sha256(f)}\n".encode())
+    return h.hexdigest()
+
+
 def resolve_psi0(path: str | Path, env: str | None = None) -> Path:
-    """``psi0.path`` as a folder: a bundled name (``authors/walker``) or a path on disk, which must exist.
+    """``psi0.path`` as a folder: a bundled name (``authors/walker``), an MLflow artifact URI (``runs:/...``,
+    downloaded once) or a path on disk, which must exist.
 
     ``env`` (a canonical task name, optional) must be the bundled ψ0's task.
     """
+    if str(path).startswith(ARTIFACT_SCHEMES):
+        return download_artifact(str(path))
     if str(path) in BUNDLED_PSI0:
         own = BUNDLED_PSI0[str(path)].env
         if env is not None and env != own:

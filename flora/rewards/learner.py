@@ -29,7 +29,7 @@ from flora.config import AdapterConfig, RewardConfig, SchemeConfig, TrialConfig
 from flora.hardware import bf16_on, resolve_device
 from flora.rewards.adapters import Adapter, make_adapter
 from flora.rewards.bradley_terry import pair_logits
-from flora.rewards.nets import RewardEnsemble
+from flora.rewards.nets import RewardEnsemble, unwrap_linear
 from flora.rewards.schemes import FitContext, TrainingScheme, make_scheme
 from flora.rewards.schemes.base import pairs_per_chunk
 from flora.seeding import child_seed, make_rng
@@ -146,6 +146,21 @@ class RewardLearner:
     def get_state(self) -> dict[str, np.ndarray]:
         """Adapter-only weights (LoRA: A/B; full: every weight) as numpy copies on the CPU, whatever the device."""
         return self.adapter.adapter_state()
+
+    def reward_state(self) -> dict[str, np.ndarray]:
+        """The adapted reward ψ as plain ensemble weights, CPU numpy: each adapted Linear's ψ0 weight plus its
+        delta, computed as :meth:`LoRALinear.merge` adds it (so a model loaded from these weights scores exactly
+        as this learner's merged one); a full adapter's weights as they are."""
+        self._unmerge()
+        out: dict[str, np.ndarray] = {}
+        with torch.no_grad():
+            for key, mod in self.ensemble.linear_slots().items():
+                lin = unwrap_linear(mod)
+                delta = getattr(mod, "delta_weight", None)
+                weight = lin.weight + delta() if callable(delta) else lin.weight
+                out[f"{key}.weight"] = weight.detach().cpu().numpy().copy()
+                out[f"{key}.bias"] = lin.bias.detach().cpu().numpy().copy()
+        return out
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
         self._unmerge()

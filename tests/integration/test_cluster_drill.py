@@ -740,7 +740,8 @@ def test_cluster_drill(tmp_path):
     from optuna.trial import TrialState
 
     from drill import LoopbackStack, wait_for
-    from sweeps.spec import load_spec, smoke
+    from sweeps.smoke import smoke
+    from sweeps.spec import load_spec
 
     sweep = smoke(load_spec(SPEC))
     run_cap, study_name = sweep.run_cap, sweep.name

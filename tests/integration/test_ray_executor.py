@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.ray
@@ -64,6 +65,10 @@ def test_inline_and_ray_give_bitwise_identical_results(ray_local, flora_cache, t
     assert ray_result["rounds"] == inline["rounds"]
     for key in ("labels_used", "trainable_params", "alpha_dial", "method", "config"):
         assert ray_result[key] == inline[key], key
+    # the adapted reward itself, weight by weight
+    assert ray_result["reward_state"].keys() == inline["reward_state"].keys()
+    for k, w in inline["reward_state"].items():
+        np.testing.assert_array_equal(ray_result["reward_state"][k], w, err_msg=k)
     # Progress arrives in order, all of it before the outcome, and equals what the inline sink saw.
     assert same([(s, m) for _, s, m in reports], sink.items)
     assert {k for k, _, _ in reports} == {"same-seed"}

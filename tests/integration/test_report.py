@@ -101,6 +101,18 @@ def _table(md: str, title: str, header: bool = False):
     return (lines[0], lines[2:]) if header else lines[2:]
 
 
+def _link(text: str) -> tuple[str, str]:
+    """``[#7](http://…)`` -> ("#7", "http://…")."""
+    m = re.fullmatch(r"\[([^\]]*)\]\(([^)\s]*)\)", text)
+    assert m, f"not a markdown link: {text!r}"
+    return m.group(1), m.group(2)
+
+
+def _run_url(exp_id: str, run_id: str) -> str:
+    """Where a trial link of a sqlite-backed sweep leads: ``mlflow ui``'s default address."""
+    return f"http://127.0.0.1:5000/#/experiments/{exp_id}/runs/{run_id}"
+
+
 def _cell(text: str) -> tuple[float, float, str]:
     """``**0.620 ± 0.050**`` -> (0.62, 0.05, "best"); italics -> "worst"."""
     mark = "best" if text.startswith("**") else "worst" if text.startswith("_") else ""
@@ -137,13 +149,16 @@ def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
     (parent,) = client.search_runs([exp.experiment_id], "tags.`flora.kind` = 'sweep'")
     children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent.info.run_id}'")
     by_cell = {(r.data.tags["budget"], r.data.tags["method"]): r for r in children}
-    names, rows = _table(md, "Table I: methods × tasks × budgets", header=True)
-    assert [(r[0], r[1], r[2]) for r in rows] == [("walker-walk", b, m) for b in ("10", "20")
-                                                  for m in ("flora", "finetune")]
+    names, all_rows = _table(md, "Table I: methods × tasks × budgets", header=True)
+    # Each budget block starts with ψ0's row (a reference), then the methods.
+    assert [(r[0], r[1], r[2]) for r in all_rows] == [("walker-walk", b, m) for b in ("10", "20")
+                                                      for m in ("ψ0 (before)", "flora", "finetune")]
+    rows = [r for r in all_rows if r[2] != "ψ0 (before)"]
     columns = {"original acc.": "pref_acc/original", "style acc.": "pref_acc/target", "retention": "retention"}
     for row in rows:
         run = by_cell[(row[1], row[2])]
-        assert row[4] == f"#{run.data.tags['optuna.trial_number']}" and row[5] == "2"
+        assert _link(row[4]) == (f"#{run.data.tags['optuna.trial_number']}", _run_url(exp.experiment_id, run.info.run_id))
+        assert row[5] == "2"
         seeds = _per_seed(client, run.info.run_id, tmp_path / run.info.run_id)
         assert len(seeds) == 2
         for label, key in columns.items():
@@ -152,7 +167,23 @@ def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
             assert mean == pytest.approx(vals.mean(), abs=6e-4), (row, key)
             assert se == pytest.approx(vals.std(ddof=1) / np.sqrt(2), abs=6e-4), (row, key)
             assert mean == pytest.approx(run.data.metrics[f"final/{key}"], abs=6e-4)  # the controller's seed mean
-    # Best (bold) and worst (italics) per column within each budget block.
+    # ψ0's row: its own accuracies (what the runs of its block logged as psi0/*), no config, trial, seeds or
+    # retention (relative to ψ0 itself), and never highlighted.
+    for row in (r for r in all_rows if r[2] == "ψ0 (before)"):
+        assert row[3:6] == ["", "", ""] and row[names.index("retention")] == "", row
+        for label in ("original acc.", "style acc."):
+            text = row[names.index(label)]
+            assert not text.startswith(("**", "_")), f"ψ0's {label} is highlighted: {text}"
+            mean, _, _ = _cell(text)
+            for m in ("flora", "finetune"):
+                assert mean == pytest.approx(by_cell[(row[1], m)].data.metrics[f"psi0/{columns[label]}"], abs=6e-4)
+    assert page.count("<tr class=ref>") == 2
+    assert f"links open in `mlflow ui --backend-store-uri {sweep.tracking}`" in md
+    for row in rows:  # the page links the same runs, escaped as HTML attributes
+        run = by_cell[(row[1], row[2])]
+        href = html.escape(_run_url(exp.experiment_id, run.info.run_id), quote=True)
+        assert f'<a href="{href}">#{run.data.tags["optuna.trial_number"]}</a>' in page
+    # Best (bold) and worst (italics) per column within each budget block, among the methods only.
     for block in (rows[:2], rows[2:]):
         for label in columns:
             a, b = (_cell(r[names.index(label)]) for r in block)
@@ -165,6 +196,8 @@ def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
     assert len(epic) == 4 and all(len(r) == 11 for r in epic)
     psi0 = {r[5] for r in epic}
     assert len(psi0) == 1, "one ψ0 for the whole bank"
+    for r in epic:
+        assert _link(r[4])[1] == _run_url(exp.experiment_id, by_cell[(r[1], r[2])].info.run_id)
 
     # Figures: every one the data supports exists, is a real PNG and is on the page; the rest say why not.
     figs = {p.name for p in (out / "figures").glob("*.png")}
@@ -178,8 +211,12 @@ def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
                    "the sweep does not vary adapter.alpha", "no alpha dial in this sweep"):
         assert reason in page and reason in md
     pareto = _table(md, "Pareto set")
-    assert {r[0] for r in pareto} == {f"#{t.number}" for t in optuna.load_study(
+    assert {_link(r[0])[0] for r in pareto} == {f"#{t.number}" for t in optuna.load_study(
         study_name=NAME, storage=sweep.storage).best_trials}
+    by_number = {f"#{r.data.tags['optuna.trial_number']}": r for r in children}
+    for r in pareto:
+        text, url = _link(r[0])
+        assert url == _run_url(exp.experiment_id, by_number[text].info.run_id)
 
     # The same files are artifacts of the parent run.
     logged = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
@@ -204,6 +241,68 @@ def test_rank_ablation_figure_from_records(tmp_path):
     (fig,) = figures.draw_rank(trials, ("pref_acc/target", "maximize"), tmp_path)
     _assert_png(fig.path)
     assert figures.draw_alpha(trials, ("pref_acc/target", "maximize"), tmp_path).startswith("the sweep does not vary")
+
+
+def test_run_links_reference_rows_and_escaping():
+    """Trial links for a tracking server (credentials stripped) and a local store; reference rows are not
+    highlighted; link text and URLs are escaped in both renderings. In-memory, no sweep."""
+    from dashboards.tables import Column, Link, RunLinks, Stat, Table
+
+    served = RunLinks.of("https://bob:secret@mlflow.example.org/ml/", "3")
+    assert served is not None and served.url("ab12") == "https://mlflow.example.org/ml/#/experiments/3/runs/ab12"
+    assert "secret" not in served.url("ab12") + served.note
+    local = RunLinks.of("sqlite:////data/mlflow.db", "7")
+    assert local is not None and local.url("r1") == "http://127.0.0.1:5000/#/experiments/7/runs/r1"
+    assert "`mlflow ui --backend-store-uri sqlite:////data/mlflow.db`" in local.note
+    assert RunLinks.of("databricks", "1") is None and RunLinks.of("sqlite:////x.db", None) is None
+
+    rows = [{"m": "ref", "v": Stat(0.9, math.nan, 1), "t": ""},
+            {"m": "a", "v": Stat(0.5, math.nan, 1), "t": Link("#1", 'http://h/?a=1&b="x" (y)|z')},
+            {"m": "b", "v": Stat(0.7, math.nan, 1), "t": Link("#2", "http://h/2")}]
+    table = Table("T", "", [Column("m", "m"), Column("t", "trial"), Column("v", "v", "max")], rows,
+                  reference=frozenset({0}))
+    assert table.marks == {(2, "v"): "best", (1, "v"): "worst"}, "the reference row (best value) does not compete"
+    body = _table(table.to_markdown(), "T")
+    assert body[0] == ["ref", "", "0.900"]
+    assert body[1][1] == "[#1](http://h/?a=1&b=\"x\"%20%28y%29%7Cz)" and body[2][1] == "[#2](http://h/2)"
+    page = table.to_html()
+    assert '<a href="http://h/?a=1&amp;b=&quot;x&quot; (y)|z">#1</a>' in page and page.count("<tr class=ref>") == 1
+
+
+def test_tsne_scales_and_target_panel_from_records(tmp_path):
+    """The reward map has a target panel (original + style_weight × style); the true rewards share one colour
+    range, ψ0 and the adapted rewards another, the style term its own."""
+    from dashboards import figures
+    from dashboards.tables import TrialRecord
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(60, 5)).round(5)
+    original, style = x[:, 0], 0.3 * x[:, 1]
+    trials = []
+    for i, method in enumerate(("flora", "finetune")):
+        tags = {"method": method, "adapter": "full", "env": "walker-walk", "budget": "10", "seed": "0,1",
+                "flora.state": "COMPLETE"}
+        results = [{"config": {"env": {"style_weight": 2.0}}, "metrics": {"pref_acc/target": 0.6 + i / 10},
+                    "probe": {"inputs": x.tolist(), "original": original.tolist(), "style": style.tolist(),
+                              "psi0": np.tanh(original).tolist(),
+                              "adapted": np.tanh(original + 2 * style + s + i).tolist()}} for s in (0, 1)]
+        trials.append(TrialRecord(i, f"run{i}", f"t{i}", "FINISHED", tags, {}, results))
+    (fig,) = figures.draw_tsne(trials, ("pref_acc/target", "maximize"), tmp_path)
+    _assert_png(fig.path)
+    assert "original + 2 × style" in fig.caption
+
+    best = {(t.method,): t for t in trials}
+    panels = figures.tsne_panels(best, x, trials[0].results[0]["probe"], 2.0)
+    by_title = {title: (values, key) for title, values, key in panels}
+    target, key = by_title["target = original + 2 × style"]
+    assert key == "true" and np.allclose(target, original + 2 * style)
+    assert [k for _, _, k in panels] == ["true", "true", "style", "learned", "learned", "learned"]
+    norms = figures.tsne_norms(panels)
+    pooled = np.concatenate([original, target])
+    assert norms["true"] == pytest.approx(tuple(np.percentile(pooled, [2, 98])))
+    learned = np.concatenate([v for _, v, k in panels if k == "learned"])
+    assert norms["learned"] == pytest.approx(tuple(np.percentile(learned, [2, 98])))
+    assert norms["style"] == pytest.approx(tuple(np.percentile(style, [2, 98])))
 
 
 # ------------------------------------------------------------------------------------------------ partial
@@ -232,10 +331,11 @@ def test_partial_sweep_says_what_is_missing(sweep, tmp_path, capsys, monkeypatch
     assert status in printed and "logged to the parent run" not in printed, "--no-log logs nothing"
     md, page = (out / "report.md").read_text(), (out / "index.html").read_text()
     assert status in md and status in page
-    unfinished = _table(md, "Trials that did not complete")
-    assert unfinished == [[f"#{failed.number}", f"t{failed.number:04d}-lora-r16-a16-b10", "FAIL",
-                           "RuntimeError: worker died (test)", ""]]
-    assert len(_table(md, "Table I: methods × tasks × budgets")) == 4, "the finished trials are still reported"
+    ((trial, *rest),) = _table(md, "Trials that did not complete")
+    assert rest == [f"t{failed.number:04d}-lora-r16-a16-b10", "FAIL", "RuntimeError: worker died (test)", ""]
+    assert _link(trial) == (f"#{failed.number}", _run_url(exp.experiment_id, run.info.run_id)), "links the failed run"
+    table_one = _table(md, "Table I: methods × tasks × budgets")
+    assert len([r for r in table_one if r[2] != "ψ0 (before)"]) == 4, "the finished trials are still reported"
 
     out = tmp_path / "mlflow-only"  # without the study the RUNNING trial is invisible: MLflow has no run for it
     assert _report(part, out, "--no-log") == 0

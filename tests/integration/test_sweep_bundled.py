@@ -21,6 +21,7 @@ from mlflow import MlflowClient  # noqa: E402
 from optuna.trial import TrialState  # noqa: E402
 
 from orchestration.store_layout import HEADLINE_METRICS  # noqa: E402
+from flora_cli.main import main as main_flora  # noqa: E402
 from sweeps.cli import main  # noqa: E402
 from sweeps.resume import make_storage  # noqa: E402
 
@@ -45,7 +46,7 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     assert f"flora report {name} --out reports/{name} --tracking-uri sqlite:///{tmp_path}/mlflow.db" in out
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
-    _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online)
+    _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online, tmp_path, monkeypatch)
     if online:  # the report on the online tier: it draws the eval curves from this real sweep
         from dashboards.report import build_report
 
@@ -57,7 +58,8 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
         assert "figures/online_returns.png" in md and "original return" in md
 
 
-def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False) -> None:
+def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bool = False, tmp_path=None,
+                  monkeypatch=None) -> None:
     from flora.envs import registry
 
     # experiment flora/<env>/<name>: "multi" when env.name is searched, else the base's task (walker by default)
@@ -108,3 +110,26 @@ def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bo
         assert not [k for k in run.data.params if k.startswith(("agent.", "online.")) or k == "psi0.online_steps"]
         history = client.get_metric_history(run.info.run_id, "pref/labels_used")
         assert [m.step for m in history] == [int(m.value) for m in history] == [10, 20], "step = labels used"
+        if tmp_path is not None and "flora.reused_from" not in run.data.tags:
+            _reload_adapted_reward(client, run, tmp_path / f"t{t.number}", monkeypatch)
+
+
+def _reload_adapted_reward(client, run, tmp_path, monkeypatch) -> None:
+    """The trial's adapted reward is an artifact that `flora reward score --psi0 runs:/...` loads and that scores
+    the trial's probe as the trial's own model did (probe inputs are stored rounded to 5 decimals)."""
+    import json
+
+    import numpy as np
+
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    (seed_dir,) = [a.path for a in client.list_artifacts(run.info.run_id, "reward")]
+    (result_file,) = [a.path for a in client.list_artifacts(run.info.run_id, "results")]
+    result = json.loads(Path(client.download_artifacts(run.info.run_id, result_file, str(tmp_path))).read_text())
+    probe = result["probe"]
+    rows, out = tmp_path / "rows.npy", tmp_path / "scores.npy"
+    np.save(rows, np.asarray(probe["inputs"], np.float32))
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", client.tracking_uri)
+    assert main_flora(["reward", "score", "--psi0", f"runs:/{run.info.run_id}/{seed_dir}", "--input", str(rows),
+                       "--out", str(out)]) == 0
+    np.testing.assert_allclose(np.load(out), probe["adapted"], atol=1e-3)
+    assert not np.allclose(np.load(out), probe["psi0"], atol=1e-6)

@@ -16,7 +16,8 @@ import pytest
 
 from sweeps.cli import main
 from sweeps.space import SpecError
-from sweeps.spec import load_spec, parse_spec, smoke
+from sweeps.smoke import smoke
+from sweeps.spec import load_spec, parse_spec
 
 ROOT = Path(__file__).resolve().parents[2]
 MALFORMED = sorted((Path(__file__).parent / "malformed").glob("*.yaml"))
@@ -66,6 +67,10 @@ def test_bundled_specs_validate_and_shrink(path):
     tiny = smoke(sweep)
     assert tiny.run_cap == 2 and tiny.name == f"{sweep.name}-smoke" and len(tiny.seeds) == 1
     assert sweep.run_cap >= 2
+    # the spec a smoke run logs (its raw form) is the sweep it ran: parsed again it gives the same trials
+    again = parse_spec(tiny.raw)
+    assert (again.name, again.base, again.dims, again.seeds, again.run_cap, again.cases) == \
+        (tiny.name, tiny.base, tiny.dims, tiny.seeds, tiny.run_cap, tiny.cases)
 
 
 def test_two_vocabularies_map_to_the_same_distributions():

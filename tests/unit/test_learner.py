@@ -164,3 +164,18 @@ def test_build_learner_from_spec(tmp_path):
                        d_orig_path=str(d / "d_orig.npz"))
     learner = build_learner_from_spec(spec)
     assert learner.scheme.name == "cotrain" and "cotrain/orig_loss" in learner.update(prefs(2))
+
+
+@pytest.mark.parametrize("adapter", ["lora", "full"])
+def test_the_exported_reward_scores_exactly_as_the_learner(adapter, tmp_path):
+    """reward_state is ψ0 plus the adapter's delta as merge() adds it: saved and loaded, it is the same function."""
+    from flora.rewards.checkpoint import load_ensemble, save_ensemble_state
+
+    learner = build_learner(psi0(), AdapterConfig(rank=4, alpha=8.0), SchemeConfig(), RCFG, seed=1,
+                            adapter_kind=adapter, scheme_kind="supervised", bf16=False)
+    learner.update(prefs(0))
+    x = np.random.default_rng(5).standard_normal((64, OBS + ACT)).astype(np.float32)
+    state = learner.reward_state()
+    save_ensemble_state(tmp_path / "r", state, env="walker-walk", obs_dim=OBS, act_dim=ACT)
+    np.testing.assert_array_equal(load_ensemble(tmp_path / "r").predict(x), learner.reward(x))
+    assert not np.array_equal(learner.reward(x), psi0().predict(x)), "training changed the reward"

@@ -139,6 +139,7 @@ def test_train_cli_runs_refuses_to_overwrite_and_names_bad_keys(tmp_path, capsys
     result = json.loads((out / "result.json").read_text())
     lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
     assert result["env_steps"] == 600 and [x["step"] for x in lines if "eval/original_return" in x] == [500, 600]
+    assert "reward_state" not in result and (out / "reward" / "manifest.json").is_file()  # the learned reward
     assert main(["train", str(path), "--out", str(out)]) == 2
     assert "pass --resume" in capsys.readouterr().err
     assert main(["train", str(path), "--out", str(tmp_path / "x"), "--set", "online.stepz=3"]) == 2

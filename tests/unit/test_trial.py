@@ -33,7 +33,7 @@ def run(cache, monkeypatch, tiny_trial):
 
 @pytest.mark.e2e
 @pytest.mark.parametrize("method", ["flora", "finetune", "surf", "flora+surf", "cotrain"])
-def test_every_method_runs_and_spends_exactly_its_budget(run, method):
+def test_every_method_runs_and_spends_exactly_its_budget(run, method, tmp_path):
     result, sink = run(method=method)
     assert result["labels_used"] == 20  # every oracle label counts; SURF's unlabelled pairs never reach it
     assert result["method"] == method
@@ -42,7 +42,22 @@ def test_every_method_runs_and_spends_exactly_its_budget(run, method):
     assert 0.0 <= result["metrics"]["epic/target"] <= 1.0
     steps = [s for s, _ in sink.records]
     assert steps == sorted(steps) and steps[-1] == 20
-    json.dumps(result)  # the result is JSON-able as written by `flora adapt --json`
+    from flora.trial import save_adapted_reward, split_reward_state
+
+    record, state = split_reward_state(result)
+    json.dumps(record)  # the record is JSON-able as written by `flora adapt --json`; the weights are numpy
+    assert state and all(isinstance(v, np.ndarray) for v in state.values())
+    # the adapted reward, saved as a checkpoint, scores the probe as the trial's own model did (the stored probe
+    # inputs are rounded to 5 decimals, hence the tolerance)
+    from flora.rewards.checkpoint import load_psi0, read_manifest
+
+    ckpt = save_adapted_reward(tmp_path / "adapted", result)
+    probe = result["probe"]
+    scores = load_psi0(ckpt).predict(np.asarray(probe["inputs"], np.float32))
+    np.testing.assert_allclose(scores, probe["adapted"], atol=1e-3)
+    assert not np.allclose(scores, probe["psi0"], atol=1e-6), "the checkpoint must be the adapted reward, not ψ0"
+    prov = read_manifest(ckpt)["provenance"]
+    assert prov["method"] == method and len(prov["psi0_sha256"]) == 64
     # what a sweep's early_terminate.metric may name is what trials log per round
     from sweeps.spec import OFFLINE_METRICS, OFFLINE_ROUND_METRICS
 
