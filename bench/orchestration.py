@@ -5,6 +5,9 @@
    Prints the ratio (target <= 1.2x) and the fixed costs that make the difference: ``ray.init``,
    placement-group creation, actor start-up (process + ``import torch`` + loading ψ0 in the learner),
    and remote-call / object-transfer time.
+1b. **Warm hosts**: ``--warm-trials`` trials in a row on ONE RayExecutor (the first on a fresh host, the rest on
+   the host it leaves: no placement group, no process start), each next to an inline run of the same trial;
+   prints the fresh and the warm ratio (target <= 1.1x) and whether every Ray trial matched inline bitwise.
 2. **Collection speed-up**: ``collect_bank`` on ``--collect-env`` (drawer-close, the slowest task)
    with 1 vs 2 env-worker actors, workers already started (start-up is printed apart).
 
@@ -48,7 +51,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="nice value of Ray worker processes (Ray's own default is 15, which starves them on a "
                         "shared machine and measures the neighbours, not Ray); -1 keeps Ray's default")
     p.add_argument("--cache", default="", help="FLORA_CACHE to use (default: a fresh temporary directory)")
+    p.add_argument("--warm-trials", type=int, default=4, help="trials in a row on one executor (warm hosts)")
     p.add_argument("--skip-trial", action="store_true")
+    p.add_argument("--skip-warm", action="store_true")
     p.add_argument("--skip-collect", action="store_true")
     p.add_argument("--json", default="", help="also write the numbers to this file")
     return p.parse_args(argv)
@@ -60,10 +65,24 @@ def trial_dict(a: argparse.Namespace) -> dict:
             "eval": {"pairs": a.eval_pairs, "epic_transitions": a.epic_transitions}}
 
 
+def timed_ray_trial(ex, key: str, cfg: dict) -> tuple[float, dict]:
+    """(wall seconds from submit to outcome, result) of one trial on executor ``ex``."""
+    from orchestration.executors import TrialRequest
+
+    t = time.perf_counter()
+    ex.submit(TrialRequest(key, cfg))
+    out: list = []
+    while not out:
+        out = ex.poll(1.0)
+    wall = time.perf_counter() - t
+    if not out[0].ok:
+        raise SystemExit(f"Ray trial failed: {out[0].error}")
+    return wall, out[0].result
+
+
 def bench_trial(a: argparse.Namespace, ray_init_s: float) -> dict:
     from flora.config import trial_config
     from flora.trial import run_offline_trial
-    from orchestration.executors import TrialRequest
     from orchestration.ray_executor import RayExecutor
 
     cfg = trial_dict(a)
@@ -78,15 +97,8 @@ def bench_trial(a: argparse.Namespace, ray_init_s: float) -> dict:
         r_inline = run_offline_trial(trial_config(cfg), roles=roles)
         inline.append(time.perf_counter() - t)
         with RayExecutor(1) as ex:
-            t = time.perf_counter()
-            ex.submit(TrialRequest(f"bench{i}", cfg))
-            out = []
-            while not out:
-                out = ex.poll(1.0)
-            ray_walls.append(time.perf_counter() - t)
-        if not out[0].ok:
-            raise SystemExit(f"Ray trial failed: {out[0].error}")
-        r_ray = out[0].result
+            wall, r_ray = timed_ray_trial(ex, f"bench{i}", cfg)
+            ray_walls.append(wall)
     assert r_ray is not None and r_inline is not None
     same = r_ray["metrics"] == r_inline["metrics"]
 
@@ -107,6 +119,31 @@ def bench_trial(a: argparse.Namespace, ray_init_s: float) -> dict:
         "setup_s": {"inline": r_inline["setup_s"], "ray": r_ray["setup_s"]}, "identical_metrics": same,
         "transfer_mb_per_s": transfer_rate(),
     }
+
+
+def bench_warm(a: argparse.Namespace) -> dict:
+    """Trials in a row on one executor, each interleaved with the same trial inline (bank and ψ0 cached)."""
+    from flora.config import trial_config
+    from flora.trial import run_offline_trial
+    from orchestration.ray_executor import RayExecutor
+
+    cfg = trial_dict(a)
+    run_offline_trial(trial_config(cfg))  # warm-up: bank and ψ0 cached; untimed
+    inline, ray_walls, identical, reused = [], [], [], []
+    with RayExecutor(1) as ex:
+        for i in range(a.warm_trials):
+            t = time.perf_counter()
+            r_inline = run_offline_trial(trial_config(cfg))
+            inline.append(time.perf_counter() - t)
+            wall, result = timed_ray_trial(ex, f"warm{i}", cfg)
+            ray_walls.append(wall)
+            identical.append(result["metrics"] == r_inline["metrics"])
+            reused.append(bool(result["orchestration"].get("reused_host")))
+    warm = [r / i for r, i, w in zip(ray_walls, inline, reused) if w]
+    return {"inline_s": inline, "ray_s": ray_walls, "reused": reused, "identical_metrics": all(identical),
+            "fresh_ratio": ray_walls[0] / inline[0],
+            "warm_ratio_median": statistics.median(warm) if warm else float("nan"),
+            "warm_ratio_range": [min(warm), max(warm)] if warm else []}
 
 
 class _TimedLearner:
@@ -235,6 +272,16 @@ def main(argv=None) -> int:
                   f"ray {r['learner_reward_s']['ray']:.2f} s")
             print(f"  setup (bank load, ψ0 lookup)    inline {r['setup_s']['inline']:.2f} s | "
                   f"ray {r['setup_s']['ray']:.2f} s")
+        if not a.skip_warm:
+            w = results["warm"] = bench_warm(a)
+            print(f"\n== warm hosts: {a.warm_trials} trials in a row on one executor, each next to an inline run ==")
+            for i, (ti, tr, re) in enumerate(zip(w["inline_s"], w["ray_s"], w["reused"])):
+                print(f"  trial {i}: inline {ti:.2f} s | ray {tr:.2f} s ({tr / ti:.2f}x, "
+                      f"{'warm host' if re else 'fresh host'})")
+            rng = w["warm_ratio_range"]
+            print(f"fresh {w['fresh_ratio']:.2f}x | warm median {w['warm_ratio_median']:.2f}x"
+                  + (f" (range {rng[0]:.2f}-{rng[1]:.2f})" if rng else "")
+                  + f" (target <= 1.1x) | identical metrics: {w['identical_metrics']}")
         if not a.skip_collect:
             c = results["collect"] = bench_collect(a)
             print(f"\n== bank collection, {a.collect_env}, {a.collect_steps} steps, env-worker actors ==")

@@ -56,6 +56,9 @@ def missing_extra(exc: ModuleNotFoundError) -> str | None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from orchestration import artifacts
+
+    artifacts.install()  # psi0.path: runs:/... (MLflow is imported only when such a path is used)
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)

@@ -35,7 +35,10 @@ from typing import Any, Callable
 import ray
 
 from flora.roles import EnvWorker, Oracle, RewardLearner, build_learner, build_oracle, build_worker, contract_members
+from orchestration import artifacts
 
+
+artifacts.install()  # a trial host resolves psi0.path runs:/... itself (MLflow imported only when one is used)
 
 # Role kinds: (builder of the plain object from its spec, the role's protocol, modules a warm host imports early).
 ROLE_KINDS: dict[str, tuple[Callable[[Any], Any], type, tuple[str, ...]]] = {
@@ -80,6 +83,13 @@ class RoleHost:
         """Set the spec of a warm host (before its role is built)."""
         if self._obj is not None:
             raise RuntimeError(f"the {self.kind} host is already built")
+        self._spec = spec
+
+    def reset(self, spec: Any) -> None:
+        """Drop the role a previous trial used and take ``spec`` for the next (a warm host between trials): the
+        next call builds a new role object, exactly as a fresh host would; only the process (its imports, its
+        warm caches) is kept."""
+        self._obj = None
         self._spec = spec
 
     def ready(self) -> dict[str, Any]:
@@ -146,6 +156,16 @@ class TrialHost:
         self.warm_learner = warm_learner
         self.env, self.timeouts = dict(env), dict(timeouts)
         self.t_created = t_created
+        # role actors of finished trials, kept for the next trial on this host (RayRoles: kind -> actors)
+        self.idle: dict[str, list[Any]] = {}
+        self.trials = 0
+
+    def run_next(self, key: str, config: dict, tag: str, env: dict[str, str], t_created: float) -> dict[str, Any]:
+        """Run another trial on this warm host (same placement group, same bundles): its role actors are the
+        previous trial's, each rebuilt from the new spec (RoleHost.reset)."""
+        self.key, self.config, self.tag, self.t_created = key, config, tag, t_created
+        self.env = dict(env)
+        return self.run()
 
     def ready(self) -> dict[str, Any]:
         return {"pid": os.getpid(), "host": socket.gethostname()}
@@ -160,12 +180,14 @@ class TrialHost:
             from flora.trial import run_trial
 
             cfg = trial_config(self.config)
+            warm, self.warm_learner = self.warm_learner, None
             roles = RayRoles(self.pg, cfg.resources, self.tag, start_timeout_s=self.timeouts["start_s"],
-                             call_timeout_s=self.timeouts["call_s"], warm_learner=self.warm_learner)
+                             call_timeout_s=self.timeouts["call_s"], warm_learner=warm, idle=self.idle)
             sink = _HubSink(self.hub, self.key, self.timeouts["report_s"])
+            self.trials += 1
             result = run_trial(cfg, roles, sink)
             result["orchestration"] = {"coordinator_start_s": t_entry - self.t_created if self.t_created else 0.0,
-                                       **roles.stats()}
+                                       "host_trial": self.trials, **roles.stats()}
             return {"ok": True, "result": result}
         except Exception as exc:  # noqa: BLE001 - the reason travels back as text (executors.py contract)
             return {"ok": False, "error": describe_role_error(exc)}

@@ -19,9 +19,17 @@ shutdown``) for the sweep controller (docs/reference-notes.md, 'Architecture' an
   role actors on their own bundles (``ray_roles.RayRoles``). The executor starts a *warm* learner
   actor on bundle 2 at the same moment, so the learner's process start and ``import torch``
   overlap the coordinator's; the trial's first learner is that actor, configured with its spec.
-  After the trial the executor kills the coordinator (its children share its fate as their owner)
-  and removes the placement group, which also kills anything left on its bundles (the warm
-  learner included): no trial leaks resources.
+  After a trial that failed, was pruned or timed out, the executor kills the coordinator (its children share
+  its fate as their owner) and removes the placement group, which also kills anything left on its bundles (the
+  warm learner included): no trial leaks resources.
+* **Warm hosts** (``reuse_hosts``, on by default; Tune's ``reuse_actors``). After a trial that finished cleanly
+  its placement group and coordinator are parked, the coordinator keeping its learner and oracle actors idle
+  (``RayRoles(idle=...)``); the next trial with the same bundles runs on that host (``TrialHost.run_next``) and
+  its roles are rebuilt from the new specs in the same processes (``RoleHost.reset``): no placement group to
+  reserve and no process to start or ``import torch`` in. Env workers are never reused (a restarted actor would
+  come back with its first spec). A parked host is checked to answer before reuse; hosts of another shape are
+  torn down when a trial needs a new placement group, and all of them at ``shutdown``. Isolation is tested: the
+  same trial on a fresh host and on a host that ran another trial gives bitwise the same result.
 * **Progress and pruning.** Coordinators report every ``sink.log`` to one ``ProgressHub`` actor;
   ``poll`` drains it and calls ``on_progress(key, step, metrics)`` in the caller's thread, always
   before the outcome of that trial. If the callback returns True the trial is stopped at once
@@ -56,6 +64,17 @@ PG_TICK_S = 0.02  # how often a waiting poll re-checks placement groups that are
 
 
 @dataclass
+class _Host:
+    """A warm trial host: the placement group and coordinator of a finished trial (with the learner and oracle
+    actors its coordinator keeps), parked for the next trial with the same bundles."""
+
+    pg: Any
+    coord: Any
+    bundles: list[dict[str, float]]
+    trials: int
+
+
+@dataclass
 class _Trial:
     request: TrialRequest
     on_progress: ProgressFn | None
@@ -70,6 +89,7 @@ class _Trial:
     pruned: bool = False
     error: str = ""
     extra: dict[str, float] = field(default_factory=dict)
+    trials_on_host: int = 0  # trials this host ran before this one (0: a fresh host)
 
 
 class RayExecutor:
@@ -83,11 +103,16 @@ class RayExecutor:
       trial_timeout_s: bound on a whole trial once started (None: only the per-call bounds).
       tick_s: how often a waiting ``poll`` drains progress.
       init_kwargs: extra ``ray.init`` arguments when this executor starts Ray.
+      reuse_hosts: keep a trial's placement group and processes for the next trial with the same bundles (Tune's
+        ``reuse_actors``): its coordinator, learner and oracle processes are reused, each role rebuilt from the new
+        trial's spec. Only hosts of trials that finished cleanly are kept; a failed, pruned or timed-out trial's
+        host is torn down.
     """
 
     def __init__(self, max_concurrency: int = 1, address: str | None = None, *, pg_timeout_s: float = 600.0,
                  start_timeout_s: float = 120.0, call_timeout_s: float = 3600.0,
-                 trial_timeout_s: float | None = None, tick_s: float = 0.25, init_kwargs: dict | None = None):
+                 trial_timeout_s: float | None = None, tick_s: float = 0.25, init_kwargs: dict | None = None,
+                 reuse_hosts: bool = True):
         if max_concurrency < 1:
             raise ValueError(f"max_concurrency must be >= 1, got {max_concurrency}")
         self.max_concurrency = int(max_concurrency)
@@ -99,6 +124,8 @@ class RayExecutor:
         self._hub: Any = None
         self._trials: dict[str, _Trial] = {}
         self._done: list[TrialOutcome] = []
+        self.reuse_hosts = bool(reuse_hosts)
+        self._idle: list[_Host] = []
 
     # ------------------------------------------------------------------------------ Executor API
     def submit(self, request: TrialRequest, on_progress: ProgressFn | None = None) -> None:
@@ -123,6 +150,15 @@ class RayExecutor:
         self._ensure_ray()
         tag = f"flora-{''.join(c if c.isalnum() else '-' for c in request.key)[:40]}-{uuid.uuid4().hex[:6]}"
         bundles = trial_bundles(res)
+        host = self._warm_host(bundles)
+        if host is not None:
+            trial = _Trial(request, on_progress, tag, host.pg, bundles, role_resources(res), t0, coord=host.coord,
+                           trials_on_host=host.trials)
+            self._trials[tag] = trial
+            trial.run_ref = host.coord.run_next.remote(tag, request.config, tag, self._trial_env(), time.time())
+            trial.t_start = time.perf_counter()
+            trial.extra.update(pg_wait_s=0.0, reused_host=1.0)
+            return
         _warn_if_too_big(bundles)
         pg = placement_group(bundles, strategy="PACK", name=tag)
         self._trials[tag] = _Trial(request, on_progress, tag, pg, bundles, role_resources(res), t0)
@@ -157,10 +193,12 @@ class RayExecutor:
                 time.sleep(wait_s)
 
     def shutdown(self) -> None:
-        """Stop every trial, release its placement group, and stop Ray if this executor started it."""
+        """Stop every trial, release its placement group (and every warm host's), and stop Ray if this executor
+        started it."""
         for trial in list(self._trials.values()):
             self._release(trial)
         self._trials.clear()
+        self._drop_idle()
         if self._hub is not None:
             _quietly(ray.kill, self._hub)
             self._hub = None
@@ -215,11 +253,8 @@ class RayExecutor:
         return out
 
     def _start(self, trial: _Trial) -> None:
-        from flora import cache
-
         trial.extra["pg_wait_s"] = time.perf_counter() - trial.t_submit
-        env = {k: v for k, v in os.environ.items() if k.startswith("FLORA_")}
-        env["FLORA_CACHE"] = str(cache.cache_root())  # resolved here: the driver's cwd decides the default
+        env = self._trial_env()
         # The learner's process start and `import torch` (the biggest fixed cost; docs/reference-notes.md, 'Ray')
         # overlap the coordinator's start; it stays on its own bundle and gets its spec later.
         warm: Any = RoleActor.options(  # an actor handle: ray's stubs do not type .method.remote()
@@ -274,14 +309,52 @@ class RayExecutor:
                 outcome = TrialOutcome(key, True, result, wall_s=wall)
             else:
                 outcome = TrialOutcome(key, False, error=reply["error"], wall_s=wall)
-        self._release(trial)
+        self._release(trial, reusable=outcome.ok)
         self._trials.pop(trial.tag, None)
         return outcome
 
-    def _release(self, trial: _Trial) -> None:
+    def _release(self, trial: _Trial, reusable: bool = False) -> None:
+        if reusable and self.reuse_hosts and trial.coord is not None:
+            self._idle.append(_Host(trial.pg, trial.coord, trial.bundles, trial.trials_on_host + 1))
+            return
         if trial.coord is not None:
             _quietly(ray.kill, trial.coord, no_restart=True)
         _quietly(remove_placement_group, trial.pg)
+
+    # ------------------------------------------------------------------------------ warm hosts
+    def _trial_env(self) -> dict[str, str]:
+        from flora import cache
+
+        env = {k: v for k, v in os.environ.items() if k.startswith("FLORA_")}
+        env["FLORA_CACHE"] = str(cache.cache_root())  # resolved here: the driver's cwd decides the default
+        return env
+
+    def _warm_host(self, bundles: list[dict[str, float]]) -> _Host | None:
+        """A parked host with exactly these bundles that still answers (its node may have died meanwhile); hosts
+        of other shapes are torn down, so a new placement group never waits behind idle ones."""
+        keep: list[_Host] = []
+        found = None
+        for host in self._idle:
+            if found is None and host.bundles == bundles:
+                try:
+                    ray.get(host.coord.ready.remote(), timeout=self.timeouts["report_s"])
+                    found = host
+                    continue
+                except RayError:
+                    pass
+            elif host.bundles == bundles:
+                keep.append(host)
+                continue
+            _quietly(ray.kill, host.coord, no_restart=True)
+            _quietly(remove_placement_group, host.pg)
+        self._idle = keep
+        return found
+
+    def _drop_idle(self) -> None:
+        for host in self._idle:
+            _quietly(ray.kill, host.coord, no_restart=True)
+            _quietly(remove_placement_group, host.pg)
+        self._idle = []
 
 
 def _warn_if_too_big(bundles: list[dict[str, float]]) -> None:

@@ -161,6 +161,7 @@ class RemoteRole:
         self._t_created = time.time()
         self._ready_ref: Any = actor.ready.remote()
         self._t_ready: float | None = None
+        self.broken = False  # a call failed in Ray (died, timed out): never handed to another trial
 
     def __getattr__(self, name: str) -> Any:
         # only reached for names that are not instance attributes: the role's contract
@@ -185,6 +186,7 @@ class RemoteRole:
             try:
                 info = ray.get(self._ready_ref, timeout=max(0.0, left))
             except RayError as exc:
+                self.broken = True
                 self._roles._kill(self.actor)
                 raise unwrap(exc, self.what, self.start_timeout_s, starting=True) from None
             self._t_ready = time.perf_counter()
@@ -197,6 +199,7 @@ class RemoteRole:
         try:
             return ray.get(ref, timeout=max(0.0, self.timeout_s - (time.perf_counter() - t0)))
         except RayError as exc:
+            self.broken = True
             if isinstance(exc, GetTimeoutError):
                 self._roles._kill(self.actor)  # a wedged actor must not keep its bundle
             raise unwrap(exc, f"{self.what}.{method}", self.timeout_s) from None
@@ -234,7 +237,7 @@ class RayWorkers:
 
     def release(self) -> None:
         for w in self.workers:
-            self._roles._kill(w.actor)
+            self._roles._kill(w.actor)  # never pooled: a restarted worker rebuilds from its first spec
 
 
 # -------------------------------------------------------------------------------------- the factory
@@ -249,18 +252,25 @@ class RayRoles:
       start_timeout_s: bound on building a role (process start, ``import torch``, loading ψ0).
       call_timeout_s: bound on any single role call (a whole bank chunk is one ``collect`` call).
       warm_learner: a learner ``RoleActor`` already started without spec on bundle 2, or None.
+      idle: the warm host's pool of learner and oracle actors (kept across the trials of one coordinator), or
+        None. With a pool those roles come from it first (each rebuilt from its new spec: RoleHost.reset) and go
+        back to it on release, so a host's next trial starts no learner or oracle process; an actor whose call
+        failed is killed instead. Env workers are never pooled: Ray restarts a crashed actor with the arguments it
+        was created with, so a restarted worker would come back with its first trial's spec.
     """
 
     def __init__(self, pg: Any, resources: ResourcesConfig, tag: str, start_timeout_s: float = 120.0,
-                 call_timeout_s: float = 3600.0, warm_learner: Any = None):
+                 call_timeout_s: float = 3600.0, warm_learner: Any = None, idle: dict[str, list[Any]] | None = None):
         self.pg, self.res, self.tag = pg, resources, tag
         self._warm_learner = warm_learner
+        self._idle = idle
         self.start_timeout_s, self.call_timeout_s = float(start_timeout_s), float(call_timeout_s)
         self._opts = role_resources(resources)
         self._serial = itertools.count()
         self._lock = threading.Lock()
         self._calls: dict[str, list[float]] = {}
         self._starts: dict[str, list[float]] = {}
+        self._reused: dict[str, int] = {}
 
     # RoleFactory -----------------------------------------------------------------------------
     def env_workers(self, specs: list[WorkerSpec]) -> RayWorkers:
@@ -284,25 +294,45 @@ class RayRoles:
         if actor is not None:
             actor.configure.remote(spec)  # this caller's calls run in order: configure, then ready
         else:
-            actor = self._create("learner", LEARNER, "learner", spec)
+            actor = self._reuse("learner", spec) or self._create("learner", LEARNER, "learner", spec)
         return cast(RewardLearner, RemoteRole(self, actor, "reward learner", "learner", RewardLearner))
 
     def oracle(self, spec: OracleSpec) -> Oracle:
         """The scripted teacher on bundle 1. Never restarted: it counts the budget."""
-        return cast(Oracle, RemoteRole(self, self._create("oracle", ORACLE, "oracle", spec), "oracle", "oracle", Oracle))
+        actor = self._reuse("oracle", spec) or self._create("oracle", ORACLE, "oracle", spec)
+        return cast(Oracle, RemoteRole(self, actor, "oracle", "oracle", Oracle))
 
     def release(self, role: Any) -> None:
-        """Kill the role's actor(s); their bundles are free again once the processes have exited."""
+        """Back to the warm host's pool (when there is one and the role is healthy), else kill the actor(s);
+        their bundles are free again once the processes have exited."""
         if isinstance(role, RayWorkers):
             role.release()
         elif isinstance(role, RemoteRole):
-            self._kill(role.actor)
+            self._retire(role.kind, role)
 
     # helpers ---------------------------------------------------------------------------------
     def _create(self, kind: str, bundle: int, name: str, spec: Any, **extra: Any) -> Any:
         strategy = PlacementGroupSchedulingStrategy(self.pg, placement_group_bundle_index=bundle)
         return RoleActor.options(scheduling_strategy=strategy, name=f"{self.tag}/{name}.{next(self._serial)}",
                                  **self._opts[bundle], **extra).remote(kind, spec)
+
+    def _reuse(self, kind: str, spec: Any) -> Any:
+        """An idle actor of ``kind`` from the warm host's pool, reset to ``spec`` (None when there is none). The
+        reset is queued before the handle's ``ready()``, so the first call sees the rebuilt role."""
+        pool = self._idle.get(kind) if self._idle is not None else None
+        if not pool:
+            return None
+        actor = pool.pop()
+        actor.reset.remote(spec)
+        with self._lock:
+            self._reused[kind] = self._reused.get(kind, 0) + 1
+        return actor
+
+    def _retire(self, kind: str, role: RemoteRole) -> None:
+        if self._idle is not None and not role.broken:
+            self._idle.setdefault(kind, []).append(role.actor)
+        else:
+            self._kill(role.actor)
 
     @staticmethod
     def _kill(actor: Any) -> None:
@@ -327,4 +357,5 @@ class RayRoles:
         """Where the trial spent time on Ray: role start-up (creation to built) and remote calls."""
         with self._lock:
             return {"start": {k: {"n": int(n), "s": float(s)} for k, (n, s) in sorted(self._starts.items())},
-                    "calls": {k: {"n": int(n), "s": float(s)} for k, (n, s) in sorted(self._calls.items())}}
+                    "calls": {k: {"n": int(n), "s": float(s)} for k, (n, s) in sorted(self._calls.items())},
+                    "reused": dict(sorted(self._reused.items()))}

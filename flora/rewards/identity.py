@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 from flora.cache import file_sha256
 from flora.errors import ConfigError, DataError
@@ -68,40 +68,15 @@ def bundled_dir(name: str) -> Path:
     return directory
 
 
+# Resolvers of ψ0 URIs by scheme prefix (``runs:/`` -> an MLflow artifact on disk). flora's core names none: the
+# layers that know a store register theirs (orchestration.artifacts, installed by the CLI and the Ray trial hosts).
+URI_RESOLVERS: dict[str, Callable[[str], Path]] = {}
 ARTIFACT_SCHEMES = ("runs:/", "mlflow-artifacts:/", "models:/")
 
 
-def download_artifact(uri: str) -> Path:
-    """An MLflow artifact folder (``runs:/RUN_ID/reward/seed0``, what sweeps log for each trial's adapted reward) on
-    disk: downloaded once into the flora cache (keyed by the URI and the tracking URI that resolves it), then
-    checked like any folder. Needs the ``sweeps`` extra (mlflow); the tracking URI is ``$MLFLOW_TRACKING_URI``."""
-    import hashlib
-    import os
-
-    from flora import cache
-    from flora.files import build_dir
-
-    try:
-        import mlflow.artifacts
-    except ModuleNotFoundError:
-        raise ConfigError("psi0.path", f"{uri} is an MLflow artifact URI, which needs mlflow: "
-                                       "pip install 'flora-rl[sweeps]'") from None
-    tracking = os.environ.get("MLFLOW_TRACKING_URI", "")
-    key = hashlib.sha256(f"{tracking}\n{uri}".encode()).hexdigest()[:24]
-    target = cache.cache_root() / "mlflow-artifacts" / key
-
-    def fetch(tmp: Path) -> None:
-        try:
-            mlflow.artifacts.download_artifacts(artifact_uri=uri, dst_path=str(tmp))
-        except Exception as exc:  # noqa: BLE001 - MLflow raises its own, many kinds: one line naming the URI
-            raise DataError(f"psi0.path: cannot download {uri} (tracking URI {tracking or 'the default'}): "
-                            f"{str(exc).splitlines()[0][:300]}") from None
-
-    if not target.is_dir():
-        build_dir(target, fetch)  # atomic: a failed or interrupted download leaves nothing behind
-    inner = [p for p in target.iterdir()]
-    # download_artifacts puts the artifact folder itself inside dst_path
-    return inner[0] if len(inner) == 1 and inner[0].is_dir() else target
+def register_resolver(prefix: str, resolve: Callable[[str], Path]) -> None:
+    """``psi0.path`` values starting with ``prefix`` become ``resolve(path)``, a folder on disk."""
+    URI_RESOLVERS[prefix] = resolve
 
 
 def psi0_digest(directory: Path) -> str:
@@ -122,7 +97,12 @@ def resolve_psi0(path: str | Path, env: str | None = None) -> Path:
     ``env`` (a canonical task name, optional) must be the bundled ψ0's task.
     """
     if str(path).startswith(ARTIFACT_SCHEMES):
-        return download_artifact(str(path))
+        for prefix, resolve in URI_RESOLVERS.items():
+            if str(path).startswith(prefix):
+                return resolve(str(path))
+        raise ConfigError("psi0.path", f"{path} is an MLflow artifact URI, which needs flora's MLflow integration "
+                                       "(the flora command line and sweeps install it; pip install "
+                                       "'flora-rl[sweeps]')")
     if str(path) in BUNDLED_PSI0:
         own = BUNDLED_PSI0[str(path)].env
         if env is not None and env != own:

@@ -685,7 +685,8 @@ def test_dockerfile_is_one_flora_image():
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     extras = project["optional-dependencies"]
     deps = " ".join(project["dependencies"] + extras["ray"] + extras["sweeps"])
-    assert "flora-rl[ray,sweeps]" in extras["all"]
+    (everything,) = extras["all"]
+    assert {"ray", "sweeps", "ui"} <= set(everything.removeprefix("flora-rl[").rstrip("]").split(","))
     assert "ray[default]==2.61" in deps and "psycopg2-binary" in deps and "mlflow" in deps
     for module in ("ray", "psycopg2", "mlflow", "optuna_dashboard"):
         assert re.search(rf"python -c \"import [^\"]*\b{module}\b", text), module

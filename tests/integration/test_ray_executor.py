@@ -76,6 +76,59 @@ def test_inline_and_ray_give_bitwise_identical_results(ray_local, flora_cache, t
     assert live_flora_pgs() == []
 
 
+def test_a_warm_host_runs_a_trial_bitwise_as_a_fresh_host(ray_local, flora_cache, tiny_config, wait_outcome,
+                                                           live_flora_pgs):
+    """Warm hosts (Tune's reuse_actors): the same trial on a fresh host and on a host that has just run another
+    trial (another method and seed) gives bitwise the same metrics and the same adapted reward."""
+    import copy
+
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    other = {**copy.deepcopy(tiny_config), "method": "finetune", "seed": 3}
+    ex = RayExecutor(1)
+    outs = []
+    try:
+        for key, cfg in (("a", tiny_config), ("b", other), ("a-again", tiny_config)):
+            ex.submit(TrialRequest(key, copy.deepcopy(cfg)))
+            outs.append(wait_outcome(ex, 180))
+            assert outs[-1].ok, outs[-1].error
+        assert live_flora_pgs() != [], "the host is parked, not torn down, between trials"
+    finally:
+        ex.shutdown()
+    first, between, again = (o.result for o in outs)
+    assert "reused_host" not in first["orchestration"] and first["orchestration"]["host_trial"] == 1
+    assert again["orchestration"]["reused_host"] == 1.0 and again["orchestration"]["host_trial"] == 3
+    assert again["orchestration"]["reused"].get("learner", 0) >= 1 and again["orchestration"]["reused"]["oracle"] >= 1
+    assert not same(between["metrics"], first["metrics"])  # the trial in between really was another one
+    assert same(again["metrics"], first["metrics"]) and same(again["psi0"]["metrics"], first["psi0"]["metrics"])
+    assert again["rounds"] == first["rounds"] and again["labels_used"] == first["labels_used"]
+    for k, w in first["reward_state"].items():
+        np.testing.assert_array_equal(again["reward_state"][k], w, err_msg=k)
+    assert live_flora_pgs() == [], "shutdown tears the warm hosts down"
+
+
+def test_a_failed_trials_host_is_never_reused(ray_local, flora_cache, tiny_config, wait_outcome, live_flora_pgs):
+    import copy
+
+    from orchestration.executors import TrialRequest
+    from orchestration.ray_executor import RayExecutor
+
+    bad = copy.deepcopy(tiny_config)
+    bad["bank"] = {**bad.get("bank", {}), "path": "/nonexistent/bank.npz"}
+    ex = RayExecutor(1)
+    try:
+        ex.submit(TrialRequest("bad", bad))
+        assert not wait_outcome(ex, 120).ok
+        ex.submit(TrialRequest("good", copy.deepcopy(tiny_config)))
+        good = wait_outcome(ex, 180)
+        assert good.ok, good.error
+        assert "reused_host" not in good.result["orchestration"], "a failed trial's host is torn down"
+    finally:
+        ex.shutdown()
+    assert live_flora_pgs() == []
+
+
 def test_role_start_errors_are_the_roles_own_message(ray_local):
     from ray.util.placement_group import placement_group, remove_placement_group
 
