@@ -130,7 +130,7 @@ def bench_warm(a: argparse.Namespace) -> dict:
     cfg = trial_dict(a)
     run_offline_trial(trial_config(cfg))  # warm-up: bank and ψ0 cached; untimed
     inline, ray_walls, identical, reused = [], [], [], []
-    with RayExecutor(1) as ex:
+    with RayExecutor(1, reuse_hosts=True) as ex:
         for i in range(a.warm_trials):
             t = time.perf_counter()
             r_inline = run_offline_trial(trial_config(cfg))

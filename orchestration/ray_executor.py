@@ -22,7 +22,7 @@ shutdown``) for the sweep controller (docs/reference-notes.md, 'Architecture' an
   After a trial that failed, was pruned or timed out, the executor kills the coordinator (its children share
   its fate as their owner) and removes the placement group, which also kills anything left on its bundles (the
   warm learner included): no trial leaks resources.
-* **Warm hosts** (``reuse_hosts``, on by default; Tune's ``reuse_actors``). After a trial that finished cleanly
+* **Warm hosts** (``reuse_hosts``, opt-in: ``flora sweep run --warm-hosts``; Tune's ``reuse_actors``). After a trial that finished cleanly
   its placement group and coordinator are parked, the coordinator keeping its learner and oracle actors idle
   (``RayRoles(idle=...)``); the next trial with the same bundles runs on that host (``TrialHost.run_next``) and
   its roles are rebuilt from the new specs in the same processes (``RoleHost.reset``): no placement group to
@@ -106,13 +106,15 @@ class RayExecutor:
       reuse_hosts: keep a trial's placement group and processes for the next trial with the same bundles (Tune's
         ``reuse_actors``): its coordinator, learner and oracle processes are reused, each role rebuilt from the new
         trial's spec. Only hosts of trials that finished cleanly are kept; a failed, pruned or timed-out trial's
-        host is torn down.
+        host is torn down. Off by default (``flora sweep run --warm-hosts``, ``flora demo`` on): a reused host keeps
+        the actor names of the trial that started it, and the cluster drill, which finds a running trial's node by
+        those names, does not yet cover node loss under a reused host.
     """
 
     def __init__(self, max_concurrency: int = 1, address: str | None = None, *, pg_timeout_s: float = 600.0,
                  start_timeout_s: float = 120.0, call_timeout_s: float = 3600.0,
                  trial_timeout_s: float | None = None, tick_s: float = 0.25, init_kwargs: dict | None = None,
-                 reuse_hosts: bool = True):
+                 reuse_hosts: bool = False):
         if max_concurrency < 1:
             raise ValueError(f"max_concurrency must be >= 1, got {max_concurrency}")
         self.max_concurrency = int(max_concurrency)

@@ -86,7 +86,7 @@ def test_a_warm_host_runs_a_trial_bitwise_as_a_fresh_host(ray_local, flora_cache
     from orchestration.ray_executor import RayExecutor
 
     other = {**copy.deepcopy(tiny_config), "method": "finetune", "seed": 3}
-    ex = RayExecutor(1)
+    ex = RayExecutor(1, reuse_hosts=True)
     outs = []
     try:
         for key, cfg in (("a", tiny_config), ("b", other), ("a-again", tiny_config)):
@@ -116,7 +116,7 @@ def test_a_failed_trials_host_is_never_reused(ray_local, flora_cache, tiny_confi
 
     bad = copy.deepcopy(tiny_config)
     bad["bank"] = {**bad.get("bank", {}), "path": "/nonexistent/bank.npz"}
-    ex = RayExecutor(1)
+    ex = RayExecutor(1, reuse_hosts=True)
     try:
         ex.submit(TrialRequest("bad", bad))
         assert not wait_outcome(ex, 120).ok
