@@ -37,9 +37,14 @@ def cpu_has_fast_bf16() -> bool:
     return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
+def _bf16_override() -> str:
+    """``FLORA_BF16``: auto (the default), force or off."""
+    return os.environ.get("FLORA_BF16", "auto").strip().lower()
+
+
 def use_bf16(requested: bool) -> bool:
     """Whether a component that ``requested`` bf16 should run it on this machine (see the module docstring)."""
-    mode = os.environ.get("FLORA_BF16", "auto").strip().lower()
+    mode = _bf16_override()
     if mode == "off":
         return False
     if mode == "force":
@@ -78,8 +83,7 @@ def bf16_on(device: torch.device, requested: bool) -> bool:
     if device.type == "cuda":
         import torch
 
-        return bool(requested) and os.environ.get("FLORA_BF16", "auto").strip().lower() != "off" and \
-            torch.cuda.is_bf16_supported()
+        return bool(requested) and _bf16_override() != "off" and torch.cuda.is_bf16_supported()
     return use_bf16(requested)
 
 

@@ -15,7 +15,6 @@ may also be written ``"0.5,1,2"`` (as ``--set eval.alphas=0.5,1`` arrives from a
 from __future__ import annotations
 
 import dataclasses
-import re
 import types
 import typing
 from typing import Annotated, Any, Iterator, NamedTuple

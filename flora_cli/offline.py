@@ -159,15 +159,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     name = "quickstart-smoke" if args.smoke else "quickstart"
     code = main(["report", name, "--out", f"reports/{name}"])
     if code == 0:
-        import optuna
-
-        from orchestration.store_layout import DEFAULT_STORAGE, STORAGE_ENV
+        from sweeps.cli import load_study
         from sweeps.report import tradeoff_lines
-        from sweeps.resume import make_storage, resolve_url
 
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
-        url = resolve_url(None, STORAGE_ENV, None, DEFAULT_STORAGE)
-        study = optuna.load_study(study_name=name, storage=make_storage(url))
+        study, _ = load_study(name, None)  # the store the sweep just used: flag, environment, then default
         print(f"\nTrade-off per method ({name}): medians (range) over its trials")
         print("\n".join(f"  {line}" for line in tradeoff_lines(study)))
         print(f"\nreport: reports/{name}/index.html")

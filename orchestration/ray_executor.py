@@ -319,9 +319,7 @@ class RayExecutor:
         if reusable and self.reuse_hosts and trial.coord is not None:
             self._idle.append(_Host(trial.pg, trial.coord, trial.bundles, trial.trials_on_host + 1))
             return
-        if trial.coord is not None:
-            _quietly(ray.kill, trial.coord, no_restart=True)
-        _quietly(remove_placement_group, trial.pg)
+        _teardown(trial.coord, trial.pg)
 
     # ------------------------------------------------------------------------------ warm hosts
     def _trial_env(self) -> dict[str, str]:
@@ -334,29 +332,30 @@ class RayExecutor:
     def _warm_host(self, bundles: list[dict[str, float]]) -> _Host | None:
         """A parked host with exactly these bundles that still answers (its node may have died meanwhile); hosts
         of other shapes are torn down, so a new placement group never waits behind idle ones."""
-        keep: list[_Host] = []
-        found = None
         for host in self._idle:
-            if found is None and host.bundles == bundles:
-                try:
-                    ray.get(host.coord.ready.remote(), timeout=self.timeouts["report_s"])
-                    found = host
-                    continue
-                except RayError:
-                    pass
-            elif host.bundles == bundles:
-                keep.append(host)
-                continue
-            _quietly(ray.kill, host.coord, no_restart=True)
-            _quietly(remove_placement_group, host.pg)
-        self._idle = keep
-        return found
+            if host.bundles != bundles:
+                _teardown(host.coord, host.pg)
+        self._idle = [h for h in self._idle if h.bundles == bundles]
+        while self._idle:
+            host = self._idle.pop()
+            try:
+                ray.get(host.coord.ready.remote(), timeout=self.timeouts["report_s"])
+                return host
+            except RayError:
+                _teardown(host.coord, host.pg)
+        return None
 
     def _drop_idle(self) -> None:
         for host in self._idle:
-            _quietly(ray.kill, host.coord, no_restart=True)
-            _quietly(remove_placement_group, host.pg)
+            _teardown(host.coord, host.pg)
         self._idle = []
+
+
+def _teardown(coord: Any, pg: Any) -> None:
+    """Kill a trial host's coordinator (its role actors share its fate) and remove its placement group."""
+    if coord is not None:
+        _quietly(ray.kill, coord, no_restart=True)
+    _quietly(remove_placement_group, pg)
 
 
 def _warn_if_too_big(bundles: list[dict[str, float]]) -> None:

@@ -143,7 +143,7 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     return code
 
 
-def _load(name: str, storage_arg: str | None):
+def load_study(name: str, storage_arg: str | None):
     """The study ``name`` (or that of the spec file ``name``) from storage, or a FloraError that lists the studies
     there."""
     import optuna
@@ -179,7 +179,7 @@ def cmd_sweep_status(args: argparse.Namespace) -> int:
     from sweeps.resume import STALE_S, Owner, is_stale
 
     try:
-        study, url = _load(args.name, args.storage)
+        study, url = load_study(args.name, args.storage)
     except FloraError as exc:
         return _error(exc)
     names = _metric_names(study)
@@ -204,7 +204,7 @@ def cmd_sweep_pareto(args: argparse.Namespace) -> int:
     from sweeps.report import best_rows, format_table, rows_to_csv
 
     try:
-        study, _ = _load(args.name, args.storage)
+        study, _ = load_study(args.name, args.storage)
     except FloraError as exc:
         return _error(exc)
     names = _metric_names(study)

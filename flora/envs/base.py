@@ -86,6 +86,8 @@ class FloraEnv(gymnasium.Env):
         self._len = task.episode_len
         self.t = 0
         self._needs_reset = True
+        self._renderer: mujoco.Renderer | None = None  # made on the first render() in rgb_array mode
+        self._render_size = (240, 320)  # (height, width); set_render changes it
 
     # -- subclass hooks -------------------------------------------------------------------------
     def mj(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -144,9 +146,9 @@ class FloraEnv(gymnasium.Env):
         if self.render_mode is None:
             return None
         model, data = self.mj()
-        renderer = getattr(self, "_renderer", None)
+        renderer = self._renderer
         if renderer is None:
-            height, width = getattr(self, "_render_size", (240, 320))
+            height, width = self._render_size
             try:
                 renderer = mujoco.Renderer(model, height=height, width=width)
             except Exception as exc:  # noqa: BLE001 - no GL backend: say how to get one
@@ -162,9 +164,8 @@ class FloraEnv(gymnasium.Env):
         return np.ascontiguousarray(frame[::-1, ::-1]) if self.camera_upside_down else frame
 
     def close_renderer(self) -> None:
-        renderer = getattr(self, "_renderer", None)
-        if renderer is not None:
-            renderer.close()
+        if self._renderer is not None:
+            self._renderer.close()
             self._renderer = None
 
     def _check_running(self) -> None:
