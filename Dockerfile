@@ -25,17 +25,22 @@ RUN apt-get update \
 
 WORKDIR /app
 
-# Dependencies first, in their own layer: it is rebuilt only when pyproject.toml changes.
-COPY pyproject.toml README.md ./
-RUN for p in flora orchestration sweeps dashboards flora_cli; do mkdir -p "$p" && touch "$p/__init__.py"; done \
-    && pip install ".[all]" "optuna-dashboard==0.21.*" \
+# Dependencies first, in their own layer: it is rebuilt only when pyproject.toml or the lock changes.
+# `.[all]` with every version from requirements.lock (the lock `make install` and CI use; `make lock` writes it):
+# the image runs the releases the tests ran. The lock's torch==2.13.0 is PyPI's Linux build here, a CUDA one (the
+# GPU worker of docker-compose.yml needs it), so pip adds its nvidia-*/triton packages, which that torch pins exactly.
+COPY pyproject.toml README.md requirements.lock ./
+RUN for p in flora orchestration sweeps dashboards labelling flora_cli; do mkdir -p "$p" && touch "$p/__init__.py"; done \
+    && pip install "pip==26.3.1" \
+    && pip install -c requirements.lock ".[all]" \
     && pip uninstall -y flora-rl \
-    && rm -rf flora orchestration sweeps dashboards flora_cli build
+    && rm -rf flora orchestration sweeps dashboards labelling flora_cli build
 
 COPY flora ./flora
 COPY orchestration ./orchestration
 COPY sweeps ./sweeps
 COPY dashboards ./dashboards
+COPY labelling ./labelling
 COPY flora_cli ./flora_cli
 # the compose submitter's entrypoint (docker-compose.yml): `ray job submit` without a shell
 COPY docker/submit.py ./docker/submit.py

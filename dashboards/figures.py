@@ -390,8 +390,11 @@ def draw_tsne(trials, objective, out: Path, seed: int = 0) -> list[Figure] | str
 
 def draw_all(data, out: Path) -> dict[str, list[Figure] | str]:
     """Every figure of the report for the finished trials of ``data`` (a dashboards.report.SweepData)."""
+    from dashboards.compose import draw_compose
+
     done, obj = data.complete, data.objective
     return {
+        "compose": draw_compose(done, out),
         "accuracy": draw_budget(done, obj, out, ACC, "accuracy_vs_budget", "Preference accuracy vs budget"),
         "epic": draw_budget(done, obj, out, EPIC, "epic_vs_budget", "EPIC distance vs budget"),
         "online": draw_online(done, obj, out),

@@ -6,7 +6,8 @@ Reads the layout of orchestration/tracking.py (docs/reference-notes.md, 'MLflow 
 ``optuna.trial_number``, ``flora.state``, ``flora.pareto``; ``final/*`` and ``psi0/*`` metrics), and each
 replicate's full trial result, the child-run artifact ``results/seed<k>.json`` (flora/trial.py). Per-seed
 statistics come from those results; a run without them (a reused trial's source is looked up first,
-then the logged seed means and ``final/<k>/std``) still gets a row.
+then the logged seed means and ``final/<k>/std``) still gets a row. An online sweep's report also embeds a short
+clip per method, rendered from the final actor its best trial logged (``policy/seed<k>``; dashboards/clips.py).
 
 The Optuna study is read when its storage exists: trial states (RUNNING and WAITING trials have no
 MLflow run yet), directions and the Pareto set. Nothing is ever created: a missing sqlite file is
@@ -271,6 +272,7 @@ class Report:
     out_dir: Path
     tables: dict[str, Any] = field(default_factory=dict)  # key -> dashboards.tables.Table
     drawn: dict[str, Any] = field(default_factory=dict)  # key -> list[dashboards.figures.Figure] | reason
+    clips: Any = None  # dashboards.clips.Clips of an online sweep; None: no clips section (offline)
     logged: bool = False
 
     index = property(lambda self: self.out_dir / "index.html")
@@ -290,6 +292,7 @@ def build_report(name: str, out_dir: str | Path, tracking_uri: str | None = None
     """Load the sweep, draw every figure its data supports, write ``index.html`` and ``report.md`` into
     ``out_dir`` and (``log_artifacts``) log them as ``report/`` artifacts of the parent run."""
     from dashboards import figures, tables
+    from dashboards.compose import compose_table
 
     tracking = resolve(tracking_uri, TRACKING_ENV, DEFAULT_TRACKING_URI)
     store = resolve(storage, STORAGE_ENV, DEFAULT_STORAGE)
@@ -305,9 +308,10 @@ def build_report(name: str, out_dir: str | Path, tracking_uri: str | None = None
     if done:
         made = {"table_one": tables.table_one(done, obj, links), "epic": tables.epic_table(done, obj, links),
                 "pareto": tables.pareto_table(done, data.pareto, data.metric_names, links)
-                if len(data.metric_names) > 1 else None}
+                if len(data.metric_names) > 1 else None, "compose": compose_table(done, links)}
         rep.tables.update({k: v for k, v in made.items() if v is not None})
         rep.drawn = figures.draw_all(data, out / "figures")
+        rep.clips = _clips(data, out)
     unfinished = tables.unfinished_table(data.trials, links)
     if unfinished is not None:
         rep.tables["unfinished"] = unfinished
@@ -317,6 +321,20 @@ def build_report(name: str, out_dir: str | Path, tracking_uri: str | None = None
         if not rep.logged:
             write_pages(rep)  # again, with the upload's failure in the status notes
     return rep
+
+
+def _clips(data: SweepData, out: Path):
+    """The clips section of an online sweep (None for offline ones); a failure becomes its one line."""
+    from dashboards import clips
+
+    if not clips.is_online(data):
+        return None
+    try:
+        from mlflow import MlflowClient
+
+        return clips.make_clips(data, out, MlflowClient(data.tracking_uri))
+    except Exception as exc:  # noqa: BLE001 - the clips illustrate; the report stands without them
+        return clips.Clips([], [f"no clips: {type(exc).__name__}: {str(exc).splitlines()[0][:300] if str(exc) else ''}"])
 
 
 def _log(rep: Report) -> bool:
@@ -330,6 +348,10 @@ def _log(rep: Report) -> bool:
         client.log_artifact(rid, str(rep.markdown), "report")
         for fig in rep.figures:
             client.log_artifact(rid, str(fig.path), "report/figures")
+        from dashboards.clips import paths
+
+        for clip in paths(rep.clips):
+            client.log_artifact(rid, str(clip), "report/clips")
     except Exception as exc:  # noqa: BLE001 - the files on disk are the report; the upload is a copy
         rep.data.notes.append(f"could not log the report to the parent run: {exc}")
         return False
@@ -340,6 +362,7 @@ def _log(rep: Report) -> bool:
 # (section id, heading, figure keys of dashboards.figures.draw_all, table keys) in page order.
 SECTIONS = (
     ("table-one", "Results", (), ("table_one",)),
+    ("compose", "Style composition", ("compose",), ("compose",)),
     ("curves", "Curves", ("accuracy", "epic", "online"), ()),
     ("ablations", "Rank and alpha ablations", ("rank", "alpha", "dial"), ()),
     ("pareto", "Pareto front", ("pareto",), ("pareto",)),
@@ -353,7 +376,8 @@ th{background:#f0f0f0}td.num,td.best,td.worst{text-align:right;font-variant-nume
 td.best{background:#d8f3dc;font-weight:bold}td.worst{background:#fde2e1;font-style:italic}
 tr.ref td{background:#f4f6fb;color:#445}
 .caption,.meta,figcaption{color:#555;font-size:13px}.status{font-size:17px;font-weight:bold}
-.skip{color:#8a6d00}img{max-width:100%;border:1px solid #eee}figure{margin:1em 0}code{background:#f5f5f5}"""
+.skip{color:#8a6d00}img{max-width:100%;border:1px solid #eee}figure{margin:1em 0}code{background:#f5f5f5}
+figure.clip{display:inline-block;vertical-align:top;max-width:340px;margin:0 1em 1em 0}video{background:#000}"""
 
 
 def _header(rep: Report) -> tuple[str, list[str], list[str]]:
@@ -362,7 +386,7 @@ def _header(rep: Report) -> tuple[str, list[str], list[str]]:
     assert d.parent is not None  # build_report refuses a sweep without one before writing
     meta = [d.spec.get("description", ""), f"experiment {d.experiment_name} (id {d.experiment_id}), parent run "
             f"sweep:{d.name} ({d.parent.info.run_id}), tracking URI {d.tracking_uri}",
-            f"objectives: " + ", ".join(f"{m} ({g})" for m, g in zip(d.metric_names, d.directions)),
+            "objectives: " + ", ".join(f"{m} ({g})" for m, g in zip(d.metric_names, d.directions)),
             f"generated {time.strftime('%Y-%m-%d %H:%M:%S %Z')}"]
     status = [d.status_line()]
     if not d.complete:
@@ -371,7 +395,7 @@ def _header(rep: Report) -> tuple[str, list[str], list[str]]:
 
 
 def write_pages(rep: Report) -> None:
-    """``index.html`` (static: tables and <img> tags, no scripts) and ``report.md`` (the same tables)."""
+    """``index.html`` (static: tables, <img> and <video> tags, no scripts) and ``report.md`` (the same tables)."""
     import html
 
     esc = html.escape
@@ -390,7 +414,7 @@ def write_pages(rep: Report) -> None:
         for sid, heading, fig_keys, table_keys in SECTIONS:
             tables = [rep.tables[k] for k in table_keys if k in rep.tables]
             drawn = [(k, rep.drawn[k]) for k in fig_keys if k in rep.drawn]
-            if sid == "unfinished" and not tables:
+            if sid in ("unfinished", "compose") and not tables:  # only sweeps that have them
                 continue
             h.append(f"<section id={sid}><h2>{esc(heading)}</h2>")
             md += [f"## {heading}", ""]
@@ -410,6 +434,13 @@ def write_pages(rep: Report) -> None:
             if not tables and not drawn:
                 h.append("<p class=skip>nothing to show</p>")
             h.append("</section>")
+            if sid == "curves" and rep.clips is not None:
+                from dashboards.clips import clip_html, clip_markdown
+
+                h += ["<section id=clips><h2>Policy clips</h2><p class=caption>The final deterministic policy of "
+                      "each method's best trial, on one seeded episode (the same for every method).</p>",
+                      *clip_html(rep.clips, esc), "</section>"]
+                md += ["## Policy clips", "", *clip_markdown(rep.clips)]
     elif "unfinished" in rep.tables:
         h.append("<section id=unfinished>" + rep.tables["unfinished"].to_html() + "</section>")
         md.append(rep.tables["unfinished"].to_markdown())

@@ -9,12 +9,16 @@ Every entry carries ``SHA256SUMS`` (``sha256sum`` format) over all its files, wr
 appears and checked on every hit: a truncated, replaced or planted file is a one-line DataError naming it,
 never a silently different result (a tampered ψ0 evaluation once changed a trial's retention) or a crash
 in every later run. Entries appear atomically (built in a temporary directory, then renamed), so a crash
-mid-build leaves nothing that a later run would mistake for a finished entry, and two concurrent trials
-racing to build the same entry both end with one complete copy.
+mid-build leaves nothing that a later run would mistake for a finished entry. Two trials that need the same
+missing entry at once (the replicate seeds of a sweep's first trial all need its bank) take turns on a lock file
+(``.locks/<kind>/<key>.lock``; ``flock``: the second waits and then finds the entry) instead of both building it;
+where the lock does
+not hold across machines (some network filesystems), the atomic rename still leaves one complete copy.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -94,6 +98,35 @@ def cached_dir(kind: str, key: str, build: Callable[[Path], object]) -> Path:
         return final
     try:
         final.parent.mkdir(parents=True, exist_ok=True)
+        locks = cache_root() / ".locks" / kind  # apart from the entries: a lock file is no part of one
+        locks.mkdir(parents=True, exist_ok=True)
+        lock = open(locks / f"{key}.lock", "a")
+    except OSError as exc:
+        raise DataError(f"cache {cache_root()} (FLORA_CACHE) is not a writable directory: "
+                        f"{exc.strerror or exc}") from None
+    with lock, _exclusive(lock):
+        if final.is_dir():  # built by whoever held the lock before us
+            verify_sums(final)
+            return final
+        return _build(final, key, build)
+
+
+@contextlib.contextmanager
+def _exclusive(f) -> Any:
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: the atomic rename alone keeps entries whole
+        yield
+        return
+    fcntl.flock(f.fileno(), fcntl.LOCK_EX)  # released when the file closes, also when the process dies
+    try:
+        yield
+    finally:
+        fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def _build(final: Path, key: str, build: Callable[[Path], object]) -> Path:
+    try:
         tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=final.parent))
     except OSError as exc:
         raise DataError(f"cache {cache_root()} (FLORA_CACHE) is not a writable directory: "

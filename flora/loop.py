@@ -110,12 +110,16 @@ class PreferenceLoop:
             probs = None if kind == "uniform" else self.learner.member_probs(needs.label_window(candidates))
             chosen = candidates.take(select(kind, probs, n, rng))
         # 3. labels: skipped queries cost budget but return no label
-        new = Preferences.from_labels(chosen, self.oracle.label(needs.label_window(chosen)))
+        labels = self.oracle.label(needs.label_window(chosen))
+        new = Preferences.from_labels(chosen, labels)
         # 4. the reward update, with the unlabelled pairs the scheme asks for (they never reach the oracle)
         extra = n * needs.unlabelled_per_query
         unlabelled = self.source.sample(extra, needs.stored, rng) if extra else None
-        metrics = self.learner.update(new, unlabelled) if len(new) else {}
-        return Round(dict(metrics), new)
+        metrics = dict(self.learner.update(new, unlabelled) if len(new) else {})
+        if labels.timed_out is not None:  # an oracle that can fail to answer says how often it did
+            metrics["pref/skipped"] = float(labels.skipped.sum())
+            metrics["pref/timed_out"] = float(labels.timed_out.sum())
+        return Round(metrics, new)
 
     def run(self, sizes: Iterable[int]) -> Iterator[Round]:
         """One :meth:`round` per entry of ``sizes`` (e.g. :func:`round_sizes` of the budget), lazily: the caller

@@ -22,9 +22,10 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from flora.config import AdapterConfig, OracleConfig, RewardConfig, SchemeConfig, TrialConfig, to_dict
+from flora.config import AdapterConfig, OracleConfig, RewardConfig, SchemeConfig, TrialConfig, teacher_dict
 from flora.envs import registry
 from flora.loop import BankPairs, PreferenceLoop, round_sizes
+from flora.progress import Progress, work
 from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory
 from flora.seeding import Streams
 from flora.types import Preferences
@@ -47,8 +48,12 @@ def psi0_learner_spec(in_dim: int, reward: RewardConfig, segment: int, seed: int
 
 
 def psi0_teacher_spec(oracle: OracleConfig, queries: int, seed: int) -> OracleSpec:
-    """The teacher of the original reward: style weight 0, a budget of ``queries`` labels."""
-    return OracleSpec(oracle, queries, seed, style_weight=0.0)
+    """The teacher of the original reward: style weight 0, a budget of ``queries`` labels. Always the scripted
+    teacher, even in a trial whose ``oracle.kind`` is human: ψ0 stands for the task's own reward, which the
+    environment already knows, so no person is asked for it."""
+    import dataclasses
+
+    return OracleSpec(dataclasses.replace(oracle, kind="scripted"), queries, seed, style_weight=0.0)
 
 
 def pretrain_rounds(queries: int) -> list[int]:
@@ -72,12 +77,13 @@ def save_psi0(out: Path, state: Mapping[str, np.ndarray], spec: Any, reward: Rew
                         provenance=provenance, d_orig=d_orig)
 
 
-def pretrain_psi0(cfg: TrialConfig, train: Any, out: Path, roles: RoleFactory | None = None) -> None:
+def pretrain_psi0(cfg: TrialConfig, train: Any, out: Path, roles: RoleFactory | None = None,
+                  progress: Progress = False) -> None:
     """ψ0 of ``cfg`` from ``train``, the training split of its segment bank, written to ``out``.
 
     Reads ``env``, ``bank.seed``, ``psi0.queries``, ``reward``, ``oracle``, ``query.segment``, the style (it only
     fills the pairs' style field: the teacher ignores it) and ``resources.learner_threads`` of ``cfg``; nothing of
-    the trial's method, budget or seed.
+    the trial's method, budget or seed. ``progress`` hears the labels of each round once ψ0 is refit on them.
     """
     from flora.rewards.schemes import query_needs
 
@@ -92,8 +98,13 @@ def pretrain_psi0(cfg: TrialConfig, train: Any, out: Path, roles: RoleFactory | 
     oracle.set_thresholds(bank_episode_return(train, spec.episode_len), segment, spec.episode_len)
     loop = PreferenceLoop(learner, oracle, BankPairs(train, cfg.style_name), query_needs(PSI0_SCHEME, None, segment),
                           streams.rng("queries"), selector=None)  # random pairs, every one asked
-    d_orig = Preferences.concat([r.new for r in loop.run(pretrain_rounds(queries)) if len(r.new)])
+    rounds = []
+    with work(progress, f"pretrain ψ0 {spec.name}", queries, unit="label") as meter:
+        for r in loop.run(pretrain_rounds(queries)):
+            rounds.append(r)
+            meter.update(len(r.new))
+    d_orig = Preferences.concat([r.new for r in rounds if len(r.new)])
     save_psi0(out, learner.get_state(), spec, cfg.reward,
-              {"bank": train.meta, "queries": queries, "oracle": to_dict(cfg.oracle), "seed": cfg.bank.seed}, d_orig)
+              {"bank": train.meta, "queries": queries, "oracle": teacher_dict(cfg.oracle), "seed": cfg.bank.seed}, d_orig)
     roles.release(learner)
     roles.release(oracle)

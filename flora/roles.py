@@ -169,12 +169,30 @@ class LearnerSpec:
 
 @dataclass(frozen=True)
 class OracleSpec:
-    """A scripted teacher: its noise model, budget, seed and how much the style counts."""
+    """An oracle: ``oracle.kind`` scripted (its noise model, seed and how much the style counts) or human (the
+    label queue ``oracle.queue``). A human oracle's pairs are stored under ``study`` with what a renderer needs to
+    find their segments again: the bank file, its content hash, the task and the style ('' where unknown)."""
 
     oracle: OracleConfig
     budget: int
     seed: int
     style_weight: float
+    study: str = ""
+    bank_path: str = ""
+    bank_hash: str = ""
+    env: str = ""
+    style: str = ""
+
+    def study_name(self) -> str:
+        """``study``, else ``oracle.study``, else a hash of the whole spec: what a restarted trial finds again."""
+        if self.study or self.oracle.study:
+            return self.study or self.oracle.study
+        import dataclasses
+        import hashlib
+        import json
+
+        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -192,6 +210,13 @@ def build_learner(spec: LearnerSpec) -> RewardLearner:
 
 
 def build_oracle(spec: OracleSpec) -> Oracle:
+    """The oracle ``spec.oracle.kind`` names; both satisfy :class:`Oracle`, so the loop never asks which."""
+    if spec.oracle.kind == "human":
+        from flora.preferences.human import HumanOracle
+        from flora.preferences.label_queue import LabelQueue
+
+        info = {"bank_path": spec.bank_path, "bank_hash": spec.bank_hash, "env": spec.env, "style": spec.style}
+        return HumanOracle(spec.oracle, spec.budget, LabelQueue(spec.oracle.queue), spec.study_name(), info)
     from flora.preferences.oracle import ScriptedTeacher
     from flora.seeding import make_rng
 

@@ -15,6 +15,7 @@ adapter's init and the training order.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -22,10 +23,11 @@ from typing import Any
 import numpy as np
 
 from flora import cache, pretrain
-from flora.config import TrialConfig, to_dict, trial_config
+from flora.config import TrialConfig, teacher_dict, to_dict, trial_config
 from flora.envs import registry
 from flora.loop import BankPairs, PreferenceLoop, round_sizes
 from flora.metrics import MetricSink, NullSink
+from flora.progress import Progress
 from flora.rewards.evaluation import relative_to_psi0
 from flora.roles import InlineRoles, LearnerSpec, OracleSpec, RoleFactory, WorkerSpec
 from flora.seeding import Streams
@@ -33,9 +35,9 @@ from flora.types import Preferences
 
 
 # Bumped whenever the streams that build a bank, its split, ψ0 or the evaluation sets change, or the layout of
-# their cache entries (4: every entry checksummed, D_orig in ψ0's manifest), so a cache made by an older flora
-# is never mistaken for the current one.
-BANK_LAYOUT = 4
+# their cache entries (4: every entry checksummed, D_orig in ψ0's manifest; 5: Meta-World banks carry
+# metaworld/slow_hand), so a cache made by an older flora is never mistaken for the current one.
+BANK_LAYOUT = 5
 
 
 def bank_streams(seed: int) -> Streams:
@@ -47,7 +49,7 @@ class TrialCoordinator:
     """Runs one offline trial against injected roles. Not thread-safe; one trial per instance."""
 
     def __init__(self, cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-                 progress: bool = False):
+                 progress: Progress = False):
         self.cfg = cfg
         self.roles = roles or InlineRoles()
         self.sink = sink or NullSink()
@@ -94,8 +96,9 @@ class TrialCoordinator:
             return resolve_psi0(self.cfg.psi0.path, env=self.spec.name)
         c = self.cfg
         key = cache.key_of("psi0", BANK_LAYOUT, bank.content_hash(), c.bank.holdout, c.psi0.queries, to_dict(c.reward),
-                           to_dict(c.oracle), c.query.segment)
-        return cache.cached_dir("psi0", key, lambda tmp: pretrain.pretrain_psi0(c, train, tmp, self.roles))
+                           teacher_dict(c.oracle), c.query.segment)
+        return cache.cached_dir("psi0", key, lambda tmp: pretrain.pretrain_psi0(c, train, tmp, self.roles,
+                                                                                  self.progress))
 
     def d_orig_path(self, psi0: Path, bank, train) -> Path:
         """ψ0's original-reward preferences (co-training's D_orig). A ψ0 flora pretrained stores the labels it was
@@ -109,7 +112,7 @@ class TrialCoordinator:
             return own
         c = self.cfg
         key = cache.key_of("d-orig", BANK_LAYOUT, bank.content_hash(), c.bank.holdout, str(psi0), c.psi0.queries,
-                           to_dict(c.oracle), c.query.segment)
+                           teacher_dict(c.oracle), c.query.segment)
 
         def build(tmp: Path) -> None:
             streams = Streams(c.bank.seed, "d-orig")
@@ -120,6 +123,24 @@ class TrialCoordinator:
             self.roles.release(oracle)
 
         return cache.cached_file("d-orig", key, ".npz", build)
+
+    def oracle_spec(self, bank) -> OracleSpec:
+        """The trial's oracle. A human one also gets the bank's path and content hash (the labelling page renders
+        segments from them; episode ids survive the train split) and a study name that a restarted trial with this
+        config finds again: ``oracle.study``, else a hash of the config without the resources (how many CPUs ran it
+        does not change which pairs are asked)."""
+        c = self.cfg
+        spec = OracleSpec(c.oracle, c.query.budget, Streams(c.seed, "trial").seed("teacher"),
+                          style_weight=c.env.style_weight)
+        if c.oracle.kind != "human":
+            return spec
+        from flora.preferences.label_queue import resolve_url
+
+        study = c.oracle.study or cache.key_of("study", {k: v for k, v in to_dict(c).items() if k != "resources"})
+        # the default queue is resolved here, in the driver's working directory, not where a Ray actor runs
+        oracle = dataclasses.replace(c.oracle, queue=resolve_url(c.oracle.queue))
+        return dataclasses.replace(spec, oracle=oracle, study=study, bank_path=str(self.bank_path().resolve()),
+                                   bank_hash=bank.content_hash(), env=self.spec.name, style=self.style)
 
     def mean_episode_return(self, bank) -> float:
         """Mean original return of a full episode of ``bank`` (what the teacher's thresholds scale with)."""
@@ -173,6 +194,30 @@ class TrialCoordinator:
         return cache.cached_json("psi0-eval", key, lambda: self.evaluate(learner, data), check_metrics)
 
     # ------------------------------------------------------------------ the trial
+    def make_roles(self, bank, train, psi0: Path, d_orig: Path) -> tuple[Any, Any]:
+        """The trial's reward learner (ψ0 under a fresh adapter) and its oracle, thresholds set."""
+        c = self.cfg
+        streams = Streams(c.seed, "trial")
+        learner = self.roles.learner(LearnerSpec(
+            str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
+            seed=streams.seed("learner"), threads=c.resources.learner_threads, d_orig_path=str(d_orig),
+            device=c.resources.device))
+        oracle = self.roles.oracle(self.oracle_spec(bank))
+        oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
+        return learner, oracle
+
+    def fit(self, learner, oracle, train) -> list[dict[str, float]]:
+        """Algorithm 1's feedback rounds on the bank's training split: the whole budget, each round logged."""
+        c = self.cfg
+        loop = PreferenceLoop.from_config(c, learner, oracle, BankPairs(train, self.style),
+                                          Streams(c.seed, "trial").rng("queries"))
+        history: list[dict[str, float]] = []
+        for r in loop.run(round_sizes(c.query.budget, c.query.rounds)):
+            metrics = {**r.metrics, "pref/labels_used": float(oracle.used)}
+            history.append(metrics)
+            self.sink.log(metrics, step=int(oracle.used))
+        return history
+
     def run(self) -> dict[str, Any]:
         from flora.rewards.identity import check_psi0
 
@@ -184,25 +229,13 @@ class TrialCoordinator:
         d_orig = self.d_orig_path(psi0, bank, train)
         t_setup = time.perf_counter() - t0
 
-        streams = Streams(c.seed, "trial")
-        learner = self.roles.learner(LearnerSpec(
-            str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
-            seed=streams.seed("learner"), threads=c.resources.learner_threads, d_orig_path=str(d_orig),
-            device=c.resources.device))
-        oracle = self.roles.oracle(OracleSpec(c.oracle, c.query.budget, streams.seed("teacher"),
-                                              style_weight=c.env.style_weight))
-        oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
+        learner, oracle = self.make_roles(bank, train, psi0, d_orig)
         data = self.eval_data(held)
         before = self.psi0_metrics(psi0, learner, data)
         psi0_canon = self.canon(learner, data)  # the adapter starts as an exact no-op: this is ψ0's
         probe = self.probe_inputs(held)
         probe_psi0 = learner.reward(probe["inputs"])
-        loop = PreferenceLoop.from_config(c, learner, oracle, BankPairs(train, self.style), streams.rng("queries"))
-        history: list[dict[str, float]] = []
-        for r in loop.run(round_sizes(c.query.budget, c.query.rounds)):
-            metrics = {**r.metrics, "pref/labels_used": float(oracle.used)}
-            history.append(metrics)
-            self.sink.log(metrics, step=int(oracle.used))
+        history = self.fit(learner, oracle, train)
 
         after = self.evaluate(learner, data, psi0_canon)
         dial = []
@@ -246,8 +279,14 @@ REWARD_STATE = "reward_state"  # the result key of the adapted reward's weights 
 
 
 def split_reward_state(result: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any] | None]:
-    """(the JSON-able record, the adapted reward's weights or None) of a trial result."""
-    record = {k: v for k, v in result.items() if k != REWARD_STATE}
+    """(the JSON-able record, the adapted reward's weights or None) of a trial result. The record leaves out
+    every numpy payload: the adapted reward, an online trial's final actor (``flora.envs.video.POLICY_STATE``) and a
+    composition's style adapters (``flora.rewards.style_adapters.STYLE_ADAPTERS``), which whoever keeps results
+    stores as files."""
+    from flora.envs.video import POLICY_STATE  # constants: neither module imports a simulator or torch
+    from flora.rewards.style_adapters import STYLE_ADAPTERS
+
+    record = {k: v for k, v in result.items() if k not in (REWARD_STATE, POLICY_STATE, STYLE_ADAPTERS)}
     return record, result.get(REWARD_STATE)
 
 
@@ -269,7 +308,7 @@ def save_adapted_reward(directory: str | Path, result: dict[str, Any]) -> Path:
 
 
 def run_offline_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-                      progress: bool = False) -> dict[str, Any]:
+                      progress: Progress = False) -> dict[str, Any]:
     """One offline trial; see :class:`TrialCoordinator`."""
     return TrialCoordinator(cfg, roles, sink, progress).run()
 
@@ -285,10 +324,16 @@ def final_metrics(result: dict[str, Any]) -> dict[str, float]:
 
 
 def run_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-              progress: bool = False) -> dict[str, Any]:
-    """One trial of either mode: offline (:class:`TrialCoordinator`) or online (:class:`flora.online.trial.OnlineTrial`)."""
+              progress: Progress = False) -> dict[str, Any]:
+    """One trial of either mode: offline (:class:`TrialCoordinator`; a composition of style adapters,
+    :mod:`flora.compose`, when ``compose.styles`` names several) or online (:class:`flora.online.trial.OnlineTrial`).
+    ``progress`` (:data:`flora.progress.Progress`): where the long builds (bank, ψ0) report how far they are."""
     if cfg.mode == "online":
         from flora.online.trial import run_online_trial
 
         return run_online_trial(cfg, roles, sink, progress)
+    if cfg.compose.style_list:
+        from flora.compose import run_compose_trial
+
+        return run_compose_trial(cfg, roles, sink, progress)
     return run_offline_trial(cfg, roles, sink, progress)

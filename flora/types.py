@@ -103,10 +103,13 @@ class PreferenceLabels:
     Attributes:
       label: (B,) float32 in {0, 1, 0.5}: P(second preferred); 0.5 marks "equal".
       skipped: (B,) bool: the teacher declined to answer (B-Pref ε_skip); ``label`` is meaningless there.
+      timed_out: (B,) bool or None: of ``skipped``, the pairs nobody answered in time (a human oracle's; None from
+        an oracle that always answers, the scripted teacher).
     """
 
     label: np.ndarray
     skipped: np.ndarray
+    timed_out: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.label.shape[0])
@@ -150,6 +153,8 @@ class Trajectory:
       obs: (T, D_o) s_t; next_obs: (T, D_o) s_{t+1}; act: (T, D_a);
       original: (T,); styles: name -> (T,) every style reward the task defines;
       success: (T,) bool (Meta-World; all False elsewhere).
+      physics: (T, nq) float64 MuJoCo qpos after each step, or None: what a segment is re-rendered from
+        (labelling.clips); env workers record it for banks, other rollouts leave it out.
     """
 
     obs: np.ndarray
@@ -158,6 +163,7 @@ class Trajectory:
     original: np.ndarray
     styles: dict[str, np.ndarray] = field(default_factory=dict)
     success: np.ndarray | None = None
+    physics: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.obs.shape[0])

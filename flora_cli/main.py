@@ -15,7 +15,8 @@ from flora.errors import FloraError
 
 # Optional dependencies by the extra that installs them (pyproject.toml): a command that needs one says which
 # extra to install instead of printing an ImportError traceback.
-EXTRAS = {"ray": "ray", "optuna": "sweeps", "mlflow": "sweeps", "psycopg2": "sweeps", "sqlalchemy": "sweeps"}
+EXTRAS = {"ray": "ray", "optuna": "sweeps", "mlflow": "sweeps", "psycopg2": "sweeps", "sqlalchemy": "sweeps", "fastapi": "label",
+          "uvicorn": "label"}
 
 
 def version() -> str:
@@ -28,7 +29,7 @@ def version() -> str:
 def build_parser() -> argparse.ArgumentParser:
     from dashboards.cli import add_report_parser
     from dashboards.runs import add_runs_parser
-    from flora_cli import keys, offline, online, render
+    from flora_cli import keys, label, offline, online, render
     from sweeps.cli import add_sweep_parser
 
     p = argparse.ArgumentParser(prog="flora", description="Preference-based reward adaptation (FLoRA) and its "
@@ -42,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_runs_parser(sub)
     keys.add_parsers(sub)
     render.add_parsers(sub)
+    label.add_parsers(sub)
     return p
 
 

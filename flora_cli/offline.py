@@ -10,6 +10,7 @@ from flora.config import parse_sets
 from flora.errors import ConfigError
 from flora.files import build_dir, check_output, write_json
 from flora.safe_yaml import read_mapping
+from flora_cli.tracked import TrackedRun, add_tracking_args
 
 
 # ------------------------------------------------------------------------------------ env / bank
@@ -107,23 +108,34 @@ def adapt_config(args: argparse.Namespace):
 
 def cmd_adapt(args: argparse.Namespace) -> int:
     cfg = adapt_config(args)  # validated before anything is built or cached
-    from flora.config import to_dict
     from flora.rewards.identity import check_psi0
 
     if args.json:
         check_output(args.json, "--json")
     if args.save_reward:
         check_output(args.save_reward, "--save-reward", "dir")
+    tracked = TrackedRun.resolve(args, cfg, "adapt")
     check_psi0(cfg)  # a named ψ0 must be this trial's (env, input layout, architecture) before any work
+    if tracked is None:
+        return _adapt(args, cfg, None)
+    with tracked.active():
+        tracked.start()
+        code = _adapt(args, cfg, tracked)
+    tracked.report()
+    return code
+
+
+def _adapt(args: argparse.Namespace, cfg: Any, tracked: "TrackedRun | None") -> int:
+    from flora.config import to_dict
 
     if args.executor == "ray":
         from orchestration.cluster import run_trial
 
-        result = run_trial(to_dict(cfg), executor="ray")
+        result = run_trial(to_dict(cfg), executor="ray")  # per-round metrics stay on the trial host
     else:
-        from flora.trial import run_offline_trial
+        from flora.trial import run_trial as run_here  # an offline trial, or a composition of style adapters
 
-        result = run_offline_trial(cfg, progress=True)
+        result = run_here(cfg, sink=tracked.sink if tracked else None, progress=True)
     m = result["metrics"]
     before = result["psi0"]["metrics"]
     print(f"{result['method']} on {cfg.env.name} ({result['style']}), budget {cfg.query.budget}, seed {cfg.seed}: "
@@ -131,6 +143,11 @@ def cmd_adapt(args: argparse.Namespace) -> int:
     for k in ("pref_acc/original", "pref_acc/target", "epic/original", "epic/target"):
         print(f"  {k:18s} psi0 {before[k]:.3f} -> adapted {m[k]:.3f}")
     print(f"  retention          {m['retention']:.3f}")
+    for k in sorted(m):
+        if k.startswith("by_style/"):
+            print(f"  {k:38s} {m[k]:.3f}")
+    for a in (result.get("compose") or {}).get("adapters", []):
+        print(f"  adapter {a['name']} ({a['labels_used']} labels): {a['dir']}")
     for row in result["alpha_dial"]:
         print(f"  scale x{row['scale']:<5g} pref_acc/original {row['pref_acc/original']:.3f}  "
               f"pref_acc/target {row['pref_acc/target']:.3f}")
@@ -141,6 +158,8 @@ def cmd_adapt(args: argparse.Namespace) -> int:
         print(f"  adapted reward written to {args.save_reward} (use it as psi0.path or with flora reward score)")
     if args.json:
         write_json(Path(args.json), split_reward_state(result)[0])
+    if tracked is not None:
+        tracked.finish(result)
     return 0
 
 
@@ -238,6 +257,7 @@ def add_parsers(sub: Any) -> None:
     ad.add_argument("--json", help="write the full result here")
     ad.add_argument("--save-reward", dest="save_reward", metavar="DIR",
                     help="write the adapted reward (ψ0 with the adapter merged in) as a flora checkpoint here")
+    add_tracking_args(ad, "adapt")
     ad.set_defaults(func=cmd_adapt)
 
     demo = sub.add_parser("demo", help="the quickstart sweep (README's main job)")

@@ -36,6 +36,7 @@ import ray
 
 from flora.roles import EnvWorker, Oracle, RewardLearner, build_learner, build_oracle, build_worker, contract_members
 from orchestration import artifacts
+from orchestration.executors import work_reporter
 
 
 artifacts.install()  # a trial host resolves psi0.path runs:/... itself (MLflow imported only when one is used)
@@ -185,7 +186,7 @@ class TrialHost:
                              call_timeout_s=self.timeouts["call_s"], warm_learner=warm, idle=self.idle)
             sink = _HubSink(self.hub, self.key, self.timeouts["report_s"])
             self.trials += 1
-            result = run_trial(cfg, roles, sink)
+            result = run_trial(cfg, roles, sink, progress=work_reporter(sink))
             result["orchestration"] = {"coordinator_start_s": t_entry - self.t_created if self.t_created else 0.0,
                                        "host_trial": self.trials, **roles.stats()}
             return {"ok": True, "result": result}

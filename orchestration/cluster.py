@@ -10,7 +10,8 @@
   bad config fails with the same ``ConfigError`` as inline, before any Ray start-up. A trial that
   fails on Ray raises :class:`TrialFailed` carrying the trial's own reason.
 
-``progress(step, metrics)``, if given, receives every intermediate report (both executors).
+``progress(step, metrics)``, if given, receives every intermediate report (both executors); with ``bars`` the
+trial's long builds (bank, ψ0) draw tqdm bars on stderr, from the Ray trial's work reports on that path.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ class _ProgressSink:
 
 def run_trial(config: Mapping[str, Any], executor: str = "inline", *,
               progress: Callable[[int, dict], Any] | None = None, address: str | None = None,
-              poll_s: float = 1.0, **executor_kwargs: Any) -> dict[str, Any]:
+              poll_s: float = 1.0, bars: bool = True, **executor_kwargs: Any) -> dict[str, Any]:
     """Run one offline trial of ``config`` (a nested TrialConfig dict) on ``executor``.
 
     Args:
@@ -52,6 +53,7 @@ def run_trial(config: Mapping[str, Any], executor: str = "inline", *,
       progress: optional ``progress(step, metrics)`` callback for intermediate metrics.
       address: Ray address for ``ray`` (default ``$RAY_ADDRESS``, else a local Ray).
       poll_s: how often the ``ray`` path wakes up to deliver progress.
+      bars: tqdm bars on stderr for the trial's bank collection and ψ0 pretraining.
       executor_kwargs: passed to ``RayExecutor`` (``pg_timeout_s``, ``call_timeout_s``, ...).
 
     Returns:
@@ -71,13 +73,22 @@ def run_trial(config: Mapping[str, Any], executor: str = "inline", *,
     if executor == "inline":
         from flora.trial import run_trial as run_local
 
-        return run_local(cfg, sink=_ProgressSink(progress) if progress else None)
+        return run_local(cfg, sink=_ProgressSink(progress) if progress else None, progress=bars)
 
-    from orchestration.executors import TrialRequest
+    from orchestration.executors import TrialRequest, split_work
     from orchestration.ray_executor import RayExecutor
+    from flora.progress import Meter
+
+    meters: dict[str, Meter] = {}
 
     def on_progress(_key: str, step: int, metrics: dict) -> bool:
-        if progress is not None:
+        work, metrics = split_work(metrics)
+        for stage, (done, total) in work.items() if bars else ():
+            meter = meters.setdefault(stage, Meter(True, stage, total))
+            meter.update(done - meter.done)
+            if done >= total:
+                meter.close()
+        if progress is not None and metrics:
             progress(step, metrics)
         return False
 
@@ -90,4 +101,6 @@ def run_trial(config: Mapping[str, Any], executor: str = "inline", *,
                     raise TrialFailed(outcome.error or "the trial was stopped")
                 return outcome.result
     finally:
+        for meter in meters.values():
+            meter.close(complete=False)
         ex.shutdown()

@@ -10,6 +10,9 @@ The sweep controller is the only caller. Contract:
   returning True asks the executor to stop that trial (it then finishes with ``pruned=True``).
 * A trial that raises finishes with ``ok=False`` and ``error`` = the trial's own message (no wall of
   framework traceback); it never hangs the executor.
+* How far a trial's long builds are (bank, ψ0, an agent's env steps: :mod:`flora.progress`) travels on the same
+  channel as reserved ``work/<stage>/done|total`` entries (:func:`work_reporter`); a listener separates them with
+  :func:`split_work` before logging anything, so they never become metrics.
 """
 
 from __future__ import annotations
@@ -23,6 +26,38 @@ from typing import Any, Callable, Protocol
 from flora.errors import FloraError
 
 ProgressFn = Callable[[str, int, dict], bool | None]
+
+WORK_PREFIX = "work/"
+# A Ray trial's report is one synchronous remote call; a bar redrawn twice a second is as useful as one per step.
+WORK_EVERY_S = 0.5
+
+
+def work_reporter(sink: Any, every_s: float = WORK_EVERY_S) -> Callable[[str, int, int], None]:
+    """A :data:`flora.progress.WorkFn` that sends ``work/<stage>/done`` and ``/total`` through ``sink.log``: the
+    first and last report of a stage always, others at most one per ``every_s`` seconds."""
+    last: dict[str, float] = {}
+
+    def report(stage: str, done: int, total: int) -> None:
+        now = time.monotonic()
+        if 0 < done < total and now - last.get(stage, -every_s) < every_s:
+            return
+        last[stage] = now
+        sink.log({f"{WORK_PREFIX}{stage}/done": float(done), f"{WORK_PREFIX}{stage}/total": float(total)}, int(done))
+
+    return report
+
+
+def split_work(metrics: dict) -> tuple[dict[str, tuple[int, int]], dict]:
+    """(stage -> (done, total), the real metrics) of one report."""
+    work: dict[str, list[int]] = {}
+    rest = {}
+    for k, v in metrics.items():
+        if k.startswith(WORK_PREFIX) and k.endswith(("/done", "/total")):
+            stage, _, part = k[len(WORK_PREFIX):].rpartition("/")
+            work.setdefault(stage, [0, 0])[part == "total"] = int(v)
+        else:
+            rest[k] = v
+    return {stage: (d, t) for stage, (d, t) in work.items()}, rest
 
 
 @dataclass(frozen=True)
@@ -76,7 +111,7 @@ def run_trial_inline(config: dict, sink=None) -> dict[str, Any]:
     from flora.config import trial_config
     from flora.trial import run_trial
 
-    return run_trial(trial_config(config), sink=sink)
+    return run_trial(trial_config(config), sink=sink, progress=work_reporter(sink) if sink is not None else False)
 
 
 def describe_error(exc: BaseException) -> str:

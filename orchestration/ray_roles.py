@@ -298,9 +298,15 @@ class RayRoles:
         return cast(RewardLearner, RemoteRole(self, actor, "reward learner", "learner", RewardLearner))
 
     def oracle(self, spec: OracleSpec) -> Oracle:
-        """The scripted teacher on bundle 1. Never restarted: it counts the budget."""
+        """The oracle on bundle 1. Never restarted: it counts the budget. A human oracle's ``label`` waits up to
+        ``oracle.timeout_s`` for people by design, so its calls get that long (and a minute to store the
+        timeouts) when it exceeds the executor's per-call bound: the oracle's own timeout must fire first, or
+        the round would be lost instead of reported as skipped."""
         actor = self._reuse("oracle", spec) or self._create("oracle", ORACLE, "oracle", spec)
-        return cast(Oracle, RemoteRole(self, actor, "oracle", "oracle", Oracle))
+        handle = RemoteRole(self, actor, "oracle", "oracle", Oracle)
+        if spec.oracle.kind == "human":
+            handle.timeout_s = max(handle.timeout_s, float(spec.oracle.timeout_s) + 60.0)
+        return cast(Oracle, handle)
 
     def release(self, role: Any) -> None:
         """Back to the warm host's pool (when there is one and the role is healthy), else kill the actor(s);

@@ -10,7 +10,10 @@ Layout:
   named ``t0007-lora-r8-a16-b100``; curated searchable tags; the resolved config flattened with dots
   as params; per-round metrics with step = labels used; ``final/*`` copies.
 
-The controller alone opens and closes runs and sets their status with ``set_terminated``
+``flora adapt`` and ``flora train`` (with ``--tracking-uri``) open one top-level run of the same shape
+(:meth:`Tracker.start_run`) in ``flora/<env>/adapt`` or ``flora/<env>/train``, tagged ``flora.kind=adapt|train``.
+
+In a sweep the controller alone opens and closes runs and sets their status with ``set_terminated``
 (FINISHED / FAILED / KILLED from the Optuna state), never through atexit (a killed process's fluent run
 ends up FINISHED; docs/reference-notes.md, 'MLflow'). All calls go through ``MlflowClient`` with explicit
 run ids, because several trials are in flight at once and the fluent API keeps one global active run.
@@ -25,7 +28,7 @@ import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Mapping, Sequence
 
 from orchestration.locks import first_contact
 from orchestration import store_layout as layout
@@ -45,34 +48,66 @@ def experiment_name(env_label: str, sweep_name: str) -> str:
     return f"flora/{env_label}/{sweep_name}"
 
 
-def trial_run_name(number: int, cfg: Any) -> str:
-    """``t0007-lora-r8-a16-b100``; the scheme joins the adapter when it is not plain supervised
-    (``lora+surf``, ``full+cotrain``); rank/alpha only for LoRA."""
+def command_experiment(cfg: Any, kind: str) -> str:
+    """``flora/<env>/adapt`` or ``flora/<env>/train``: a command's runs sit next to the sweeps of their task."""
+    return experiment_name(_canonical_env(cfg.env.name), kind)
+
+
+def run_label(cfg: Any) -> str:
+    """``lora-r8-a16-b100``; the scheme joins the adapter when it is not plain supervised (``lora+surf``,
+    ``full+cotrain``); rank/alpha only for LoRA."""
     label = cfg.adapter_kind + ("" if cfg.scheme_kind == "supervised" else f"+{cfg.scheme_kind}")
-    parts = [f"t{number:04d}", label]
+    parts = [label]
     if cfg.adapter_kind == "lora":
         parts += [f"r{cfg.adapter.rank}", f"a{cfg.adapter.alpha:g}"]
     parts.append(f"b{cfg.query.budget}")
     return "-".join(parts)
 
 
-def trial_tags(number: int, study_name: str, cfg: Any, seeds: list, retry_of: int | None = None) -> dict[str, str]:
-    """Searchable string tags (UI filter ``tags.adapter = 'lora' and tags.rank = '8'``)."""
+def trial_run_name(number: int, cfg: Any) -> str:
+    """``t0007-lora-r8-a16-b100`` (:func:`run_label` after the trial number)."""
+    return f"t{number:04d}-{run_label(cfg)}"
+
+
+def trial_params(configs: Sequence[Any]) -> dict[str, Any]:
+    """A run's params: the resolved config of its replicates (one TrialConfig per seed, equal but for the seed)
+    flattened with dots, less the fields the trial never reads (:meth:`TrialConfig.unread_fields`), and ``seed``
+    = the replicate seeds. Exactly what the trial reads, so runs that differ only in ignored fields compare
+    equal in the UI."""
+    from flora.config import flatten, to_dict
+
+    cfg = configs[0]
+    unread = cfg.unread_fields()
+    flat = {k: v for k, v in flatten(to_dict(cfg)).items() if k not in unread}
+    flat["seed"] = ",".join(str(c.seed) for c in configs)
+    return flat
+
+
+def config_tags(cfg: Any, seeds: Sequence[int]) -> dict[str, str]:
+    """The searchable tags of what a run computes (UI filter ``tags.adapter = 'lora' and tags.rank = '8'``)."""
     tags = {
-        layout.KIND: "trial",
-        "optuna.study_name": study_name,
-        "optuna.trial_number": str(number),
         "method": cfg.method_name,
         "adapter": cfg.adapter_kind,
         "scheme": cfg.scheme_kind,
         "budget": str(cfg.query.budget),
         "env": _canonical_env(cfg.env.name),
         "seed": ",".join(str(s) for s in seeds),
-        layout.STATE: "RUNNING",
-        layout.PARETO: "false",
     }
     if "adapter.rank" not in cfg.unread_fields():  # rank/alpha mean nothing for a full fine-tune
         tags["rank"], tags["alpha"] = str(cfg.adapter.rank), f"{cfg.adapter.alpha:g}"
+    return tags
+
+
+def trial_tags(number: int, study_name: str, cfg: Any, seeds: list, retry_of: int | None = None) -> dict[str, str]:
+    """A sweep trial's tags: :func:`config_tags` plus its study, number and state."""
+    tags = {
+        layout.KIND: "trial",
+        "optuna.study_name": study_name,
+        "optuna.trial_number": str(number),
+        **config_tags(cfg, seeds),
+        layout.STATE: "RUNNING",
+        layout.PARETO: "false",
+    }
     if retry_of is not None:
         tags["retry_of"] = str(retry_of)
     return tags
@@ -219,15 +254,20 @@ class Tracker:
         self._pending = [f for f in self._pending if not f.done() or f.exception() is not None]
         self._pending.append(self._pool.submit(job))
 
-    def drain(self) -> None:
-        """Wait for the background writes; report (not raise) their errors."""
+    def drain(self, strict: bool = False) -> None:
+        """Wait for the background writes; report their errors, and with ``strict`` raise the first one (a run
+        whose params or artifacts did not all arrive must not end FINISHED)."""
         import sys
 
+        first: BaseException | None = None
         for f in self._pending:
             exc = f.exception()
             if exc is not None:
                 print(f"flora: warning: a background write failed: {exc}", file=sys.stderr)
+                first = first or exc
         self._pending = []
+        if strict and first is not None:
+            raise first
 
     def close(self) -> None:
         self.drain()
@@ -299,11 +339,18 @@ class Tracker:
     def start_trial(self, experiment_id: str, parent_id: str, name: str, tags: Mapping[str, str],
                     params: Mapping[str, Any]) -> str:
         """A child run under ``parent_id`` with its tags and (batched) params."""
+        return self._create_run(experiment_id, name, {PARENT_TAG: parent_id, **tags}, params)
+
+    def start_run(self, experiment_id: str, name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
+        """A top-level run (no parent) with provenance tags, ``tags`` and (batched) params; the params are
+        written on the background writer, so ``drain(strict=True)`` before ending it."""
+        return self._create_run(experiment_id, name, tags, params)
+
+    def _create_run(self, experiment_id: str, name: str, tags: Mapping[str, str], params: Mapping[str, Any]) -> str:
         from mlflow.entities import Param
 
         with self.timed():
-            run = self.client.create_run(experiment_id, run_name=name,
-                                         tags={**provenance_tags(), PARENT_TAG: parent_id, **tags})
+            run = self.client.create_run(experiment_id, run_name=name, tags={**provenance_tags(), **tags})
         rid = run.info.run_id
         items = [Param(k, _param_value(v)) for k, v in params.items()]
         for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
@@ -362,18 +409,36 @@ class Tracker:
             self.client.log_text(run_id, text, name)
 
     def log_reward(self, run_id: str, result: Mapping[str, Any], path: str) -> None:
-        """A trial result's adapted reward as a flora checkpoint under artifact ``path``, written and uploaded on
-        the background writer (the result is not used by anyone else afterwards)."""
+        """A trial result's adapted reward as a flora checkpoint under artifact ``path``."""
+        from flora.trial import save_adapted_reward
+
+        self._upload_folder(run_id, path, lambda folder: save_adapted_reward(folder, dict(result)))
+
+    def log_style_adapters(self, run_id: str, result: Mapping[str, Any], path: str) -> None:
+        """A composition trial's style adapters (:func:`flora.rewards.style_adapters.save_style_adapters`) under
+        artifact ``path``, one folder per style."""
+        from flora.rewards.style_adapters import save_style_adapters
+
+        self._upload_folder(run_id, path, lambda folder: save_style_adapters(folder, dict(result)))
+
+    def log_policy(self, run_id: str, result: Mapping[str, Any], path: str) -> None:
+        """An online trial result's final actor as a policy artifact folder (:func:`flora.envs.video.save_policy`)
+        under artifact ``path``."""
+        from flora.envs.video import save_policy
+
+        self._upload_folder(run_id, path, lambda folder: save_policy(folder, dict(result)))
+
+    def _upload_folder(self, run_id: str, path: str, write: Callable[[Path], Any]) -> None:
+        """``write(folder)`` into a temporary folder, uploaded as artifact ``path``, all on the background writer
+        (a trial's result is not used by anyone else afterwards)."""
         import shutil
         import tempfile
 
-        from flora.trial import save_adapted_reward
-
         def upload() -> None:
-            folder = Path(tempfile.mkdtemp(prefix="flora-reward-"))
+            folder = Path(tempfile.mkdtemp(prefix="flora-artifact-"))
             try:
-                save_adapted_reward(folder / "ckpt", dict(result))
-                self.client.log_artifacts(run_id, str(folder / "ckpt"), path)
+                write(folder / "out")
+                self.client.log_artifacts(run_id, str(folder / "out"), path)
             finally:
                 shutil.rmtree(folder, ignore_errors=True)
 

@@ -3,7 +3,8 @@
 One controller process (docs/reference-notes.md, 'Architecture'):
 
 * opens or resumes the study (sweeps.resume) and the MLflow parent run (orchestration.tracking);
-* per trial: ``study.ask(distributions)`` (define-and-run), one TrialConfig per replicate seed, a child
+* per trial: ``study.ask()`` then one ``suggest_*`` per parameter the trial reads (sweeps.conditional.Plan: the
+  LoRA shape of a full fine-tune is never drawn), one TrialConfig per replicate seed, a child
   MLflow run, one TrialRequest per seed to the executor; per-round progress goes to MLflow (mean over
   seeds at each step) and, for single-objective sweeps with ``early_terminate``, to
   ``trial.report``/``should_prune``; at the end ``tell`` the mean over seeds of each objective;
@@ -32,12 +33,14 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 from flora.errors import FloraError
-from orchestration.executors import TrialOutcome, TrialRequest
+from orchestration.executors import TrialOutcome, TrialRequest, split_work
 from orchestration.locks import claim_lock
-from orchestration.tracking import FAILED, FINISHED, KILLED, Tracker, experiment_name, trial_run_name, trial_tags
+from orchestration.tracking import FAILED, FINISHED, KILLED, Tracker, experiment_name, trial_params, trial_run_name, \
+    trial_tags
 from sweeps import recovery, resume
 from sweeps.report import StepMeans, SweepResult, aggregate, best_rows, dial_series, log_parent_summary, nondominated
-from sweeps.space import distributions, effective_key, resolve
+from sweeps.conditional import plan, suggest
+from sweeps.space import effective_key, resolve
 from flora.trial import split_reward_state
 from orchestration import store_layout as layout
 
@@ -106,6 +109,7 @@ class SweepController:
         self._finals: dict[int, dict] = {}  # this controller's COMPLETE trials' final/* metrics (for reuse)
         self._snap: tuple[float, list] = (0.0, [])
         self._bar: tqdm | None = None
+        self._work = ""  # the build a trial reported last (bank, ψ0, agent steps), shown on the bar
 
     # ------------------------------------------------------------------------------------------------ timing
     def _timed(self, what: str, fn, *a, **kw):
@@ -134,7 +138,7 @@ class SweepController:
             self.study.set_user_attr("mlflow.parent_run_id", self.parent_id)
             self.study.set_user_attr("mlflow.experiment_id", self.experiment_id)
         self.tracker.log_dict(self.parent_id, s.raw, "sweep.yaml")
-        self.distributions = distributions(list(s.dims))
+        self.plan = plan(s.base, list(s.dims), s.cases)
         self._snapshot()
         self._pareto = self._pareto_set()
 
@@ -194,7 +198,7 @@ class SweepController:
                 done, running, _ = self._counts(trials)
                 if done + len(running) >= self.sweep.run_cap or not recovery.can_ask(self.sweep, trials):
                     return
-                trial = self._timed("ask", self.study.ask, self.distributions)
+                trial = self._timed("ask", self._ask)
                 trials = self._snapshot()
                 done, running, _ = self._counts(trials)
                 if trial.number not in running[: max(0, self.sweep.run_cap - done)]:
@@ -205,6 +209,14 @@ class SweepController:
                 self._timed("storage", trial.set_user_attr, resume.OWNER, self.owner.attr())
                 self.heartbeat.add(trial)
             self._launch(trial)
+
+    def _ask(self):
+        """A new trial with the params it reads, drawn in the plan's order. An enqueued retry gets its stored
+        params back from the same suggestions; it holds exactly the names it held before, because the
+        deciding ones come first and take their stored values."""
+        trial = self.study.ask()
+        self.plan.draw(lambda d: suggest(trial, d))
+        return trial
 
     def _withdraw(self, trial) -> None:
         """Another controller took the last slot at the same moment: give this trial back (see module doc)."""
@@ -232,7 +244,7 @@ class SweepController:
 
     def _start(self, trial, configs: list, key: str) -> None:
         """Reuse an identical COMPLETE computation, wait for an identical one in flight, or run the trial."""
-        from flora.config import flatten, to_dict
+        from flora.config import to_dict
 
         s = self.sweep
         source = self._same_computation(key)
@@ -241,8 +253,7 @@ class SweepController:
             return
         seeds = [c.seed for c in configs]
         retry_of = trial.user_attrs.get("retry_of")
-        flat = {k: v for k, v in flatten(to_dict(configs[0])).items() if k not in configs[0].unread_fields()}
-        flat["seed"] = ",".join(str(x) for x in seeds)  # exactly the params the trial reads, its replicate seeds
+        flat = trial_params(configs)  # exactly the params the trial reads, its replicate seeds
         tags = trial_tags(trial.number, s.name, configs[0], seeds, retry_of)
         if source is not None:
             tags[layout.REUSED_FROM] = str(source.number)
@@ -277,6 +288,9 @@ class SweepController:
         sink = self.tracker.sink(rid)
         sink.log(finals, int(finals.get("final/labels_used", 0)))
         self._timed("storage", trial.set_user_attr, layout.REUSED_FROM, source.number)
+        for name in layout.HEADLINE_METRICS:  # the same results as its source, in optuna-dashboard's table too
+            if name in source.user_attrs:
+                self._timed("storage", trial.set_user_attr, name, source.user_attrs[name])
         self._close(trial, rid, sink, FINISHED, {layout.STATE: "COMPLETE"}, TrialState.COMPLETE, list(source.values))
         self._reused += 1
         self._record(trial, list(source.values))
@@ -300,6 +314,9 @@ class SweepController:
             live = self._by_key.get(key)
             if live is None or live.stop:
                 return True
+            work, metrics = split_work(metrics)
+            if work:
+                self._show_work(live.trial.number, work)
             metrics = {k: v for k, v in metrics.items() if not k.startswith("final/")}  # finals come from results
             if not metrics:
                 return False
@@ -331,6 +348,9 @@ class SweepController:
         live.outstanding.discard(o.key)
         if o.ok:
             record, reward = split_reward_state(o.result)
+            from flora.envs.video import POLICY_STATE
+            from flora.rewards.style_adapters import STYLE_ADAPTERS
+
             live.results[o.key] = record
             seed = o.key.rsplit('/s', 1)[1]
             # Each replicate's full result as artifact results/seed<k>.json: per-seed statistics for
@@ -338,6 +358,10 @@ class SweepController:
             self.tracker.log_dict(live.run_id, record, f"results/seed{seed}.json", background=True)
             if reward is not None:  # the adapted reward, loadable as runs:/<run>/reward/seed<k> (psi0.path, score)
                 self.tracker.log_reward(live.run_id, o.result, f"reward/seed{seed}")
+            if o.result.get(POLICY_STATE) is not None:  # an online trial's final actor: runs:/<run>/policy/seed<k>
+                self.tracker.log_policy(live.run_id, o.result, f"policy/seed{seed}")
+            if o.result.get(STYLE_ADAPTERS):  # a composition's adapters: runs:/<run>/adapters/seed<k>/<style>
+                self.tracker.log_style_adapters(live.run_id, o.result, f"adapters/seed{seed}")
         elif o.pruned:
             live.stop = live.stop or "pruned"
         else:
@@ -453,7 +477,20 @@ class SweepController:
     def _advance(self, n: int = 1) -> None:
         if self._bar is not None:
             self._bar.update(n)
-            self._bar.set_postfix(running=len(self._live), failed=self._failed, refresh=False)
+            self._postfix(refresh=False)
+
+    def _postfix(self, refresh: bool) -> None:
+        assert self._bar is not None
+        extra = {"build": self._work} if self._work else {}
+        self._bar.set_postfix(running=len(self._live), failed=self._failed, **extra, refresh=refresh)
+
+    def _show_work(self, number: int, work: dict[str, tuple[int, int]]) -> None:
+        """A long build inside trial ``number`` (its bank, ψ0, an agent's env steps): on the bar, never logged,
+        since a sweep's first trial can spend minutes there with the bar otherwise standing still."""
+        stage, (done, total) = next(iter(work.items()))
+        self._work = f"#{number} {stage} {100 * done // max(1, total)}%" if done < total else ""
+        if self._bar is not None:
+            self._postfix(refresh=True)
 
     def run(self) -> SweepResult:
         """Run to completion. Raises SweepAborted; on Ctrl-C/SIGTERM, in-flight trials become FAIL
@@ -555,7 +592,7 @@ class SweepController:
         best = best_rows(self.study, self.sweep.metric_names)
         try:
             log_parent_summary(self.tracker, self.parent_id, self.study, self.sweep.metric_names,
-                               self.sweep.directions, best)
+                               self.sweep.directions, best, self.sweep)
             if status != FINISHED or done >= self.sweep.run_cap:
                 self.tracker.end(self.parent_id, status, {layout.COMPLETED: str(done)})
         except Exception as exc:  # noqa: BLE001 - never hide the sweep's own outcome behind a summary error

@@ -27,7 +27,6 @@ reported (:func:`given_up`), never silently replaced by a second run of another 
 
 from __future__ import annotations
 
-import itertools
 from typing import Any, Callable
 from orchestration import store_layout as layout
 
@@ -129,52 +128,69 @@ def recover_stale(study, owner, stale_s: float, max_retries: int, on_failed: Cal
 # ----------------------------------------------------------------------------------------------------------------
 # Grid coverage
 
-def _grid(sweep) -> tuple[list[str], set[tuple]] | None:
+# Grid classes per spec hash: counting them builds one trial config per new prefix of every grid point, and
+# can_ask runs before every ask.
+_CLASSES: dict[str, dict[tuple, int]] = {}
+
+
+def _grid(sweep) -> dict[tuple, int] | None:
+    """The grid's points as :func:`sweeps.conditional.grid_classes`: params key -> number of points, or None."""
+    from sweeps.conditional import grid_classes, plan
     from sweeps.space import grid
 
     g = grid(list(sweep.dims)) if sweep.method in ("grid", "bruteforce") else None
     if not g:
         return None
-    names = sorted(g)
-    return names, set(itertools.product(*(g[n] for n in names)))
+    if sweep.sha not in _CLASSES:
+        _CLASSES[sweep.sha] = grid_classes(plan(sweep.base, list(sweep.dims), sweep.cases), g)
+    return _CLASSES[sweep.sha]
 
 
-def _point(t, names: list[str]) -> tuple:
+def _point(t) -> tuple:
+    from sweeps.conditional import params_key
+
     params = t.params or t.system_attrs.get("fixed_params", {})  # a WAITING trial has only its fixed params
-    return tuple(params.get(n) for n in names)
+    return params_key(params)
 
 
 def can_ask(sweep, trials: list) -> bool:
     """Whether ``study.ask`` would start a trial that is not a second run of a point already tried: a
-    WAITING trial is there (ask takes it first), or some grid point has no trial at all."""
+    WAITING trial is there (ask takes it first), or some grid point has no trial at all.
+
+    A trial holds only the params it reads, so the points that differ only in what it ignores (a full
+    fine-tune's ``adapter.rank``) share its params: a class of n points is covered by n trials of those
+    params. Only first tries count (no ``retry_of``): a retry reruns its original's point, the sampler
+    handed each first try a point of its own."""
     from optuna.trial import TrialState
 
     if any(t.state == TrialState.WAITING for t in trials):
         return True
-    grid = _grid(sweep)
-    if grid is None:
+    classes = _grid(sweep)
+    if classes is None:
         return True
-    names, points = grid
-    return bool(points - {_point(t, names) for t in trials})
+    tried: dict[tuple, int] = {}
+    for t in trials:
+        if "retry_of" not in t.user_attrs:
+            tried[_point(t)] = tried.get(_point(t), 0) + 1
+    return any(tried.get(k, 0) < n for k, n in classes.items())
 
 
 def given_up(sweep, trials: list) -> list[dict]:
     """Grid points tried, never COMPLETE or PRUNED, and with nothing in flight or waiting: after a
-    :func:`requeue`, points whose retries are used up (each with its FAIL counts); [] for other samplers."""
+    :func:`requeue`, points whose retries are used up (each with its FAIL counts); [] for other samplers.
+    Each is named by the params its trials hold (see :func:`can_ask`)."""
     from optuna.trial import TrialState
 
-    grid = _grid(sweep)
-    if grid is None:
+    if _grid(sweep) is None:
         return []
-    names = grid[0]
     by_point: dict[tuple, list] = {}
     for t in trials:
-        by_point.setdefault(_point(t, names), []).append(t)
+        by_point.setdefault(_point(t), []).append(t)
     out = []
     for p, ts in sorted(by_point.items(), key=lambda kv: repr(kv[0])):
         if all(t.state == TrialState.FAIL for t in ts):
             real = sum(t.user_attrs.get(FAIL_KIND) in (FAILED, FINAL) for t in ts)
-            out.append({"params": dict(zip(names, p)), "failed": real, "interrupted": len(ts) - real})
+            out.append({"params": dict(p), "failed": real, "interrupted": len(ts) - real})
     return out
 
 

@@ -6,6 +6,7 @@ Used by the controller (parent-run artifacts) and by ``flora sweep status|pareto
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from statistics import fmean as _mean
 from orchestration import store_layout as layout
@@ -109,11 +110,67 @@ def dial_series(results: list[dict]) -> dict[int, dict[str, float]]:
     return {step: {k: _mean(v) for k, v in m.items()} for step, m in series.items()}
 
 
-def log_parent_summary(tracker, parent_id: str, study, metric_names: list[str], directions: list[str],
-                       best: list[dict]) -> None:
-    """Parent run: ``pareto.csv`` (MO) or ``best.csv`` (SO), and the ``sweep/hypervolume`` history (MO)."""
+def parent_params(sweep) -> dict[str, str]:
+    """The sweep's own settings as MLflow params of its parent run, so the compare view lines sweeps up by how
+    they searched: the method, seeds, objectives and one ``space.<name>`` per parameter (the run cap, which a
+    resumed sweep may raise, is the metric ``sweep/run_cap``: MLflow params never change once written)."""
+    out = {"sweep.method": sweep.method, "sweep.mode": sweep.mode, "sweep.seeds": ",".join(map(str, sweep.seeds)),
+           "sweep.sampler_seed": str(sweep.seed),
+           "sweep.objectives": ", ".join(f"{n}:{g}" for n, g in sweep.objectives)}
+    for d in sweep.dims:
+        if d.kind == "constant":
+            text = repr(d.value)
+        elif d.kind == "categorical":
+            text = "{" + ", ".join(map(str, d.choices)) + "}"
+        else:
+            text = f"[{d.low}, {d.high}]" + (" log" if d.log else "") + (f" step {d.step}" if d.step else "")
+        out[f"space.{d.name}"] = text[:500]  # MLflow's param value limit is far above any real space
+    return out
+
+
+def parent_metrics(study, metric_names: list[str], directions: list[str]) -> dict[str, float]:
+    """Summary metrics of the parent run: trial counts by state, the best value of each objective (over the
+    Pareto set for several), and the single-objective best trial's headline metrics (its user attributes)."""
     from optuna.trial import TrialState
 
+    trials = study.get_trials(deepcopy=False)
+    out = {f"sweep/trials_{s.name.lower()}": float(sum(t.state == s for t in trials))
+           for s in (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)}
+    done = [t for t in trials if t.state == TrialState.COMPLETE and t.values]
+    if not done:
+        return out
+    chosen = study.best_trials if len(directions) > 1 else [study.best_trial]
+    for i, (name, goal) in enumerate(zip(metric_names, directions)):
+        values = [t.values[i] for t in chosen if math.isfinite(t.values[i])]
+        if values:
+            out[f"best/{name}"] = max(values) if goal == "maximize" else min(values)
+    if len(directions) == 1:
+        for k in layout.HEADLINE_METRICS:
+            v = study.best_trial.user_attrs.get(k)
+            if isinstance(v, (int, float)) and math.isfinite(v):
+                out[f"best_trial/{k}"] = float(v)
+    return out
+
+
+def log_parent_summary(tracker, parent_id: str, study, metric_names: list[str], directions: list[str],
+                       best: list[dict], sweep=None) -> None:
+    """Parent run: the sweep's settings as params (:func:`parent_params`), summary metrics
+    (:func:`parent_metrics`), ``pareto.csv`` (MO) or ``best.csv`` (SO), and the ``sweep/hypervolume`` history (MO)."""
+    from mlflow.entities import Metric, Param
+    from optuna.trial import TrialState
+
+    now = int(time.time() * 1000)
+    summary = parent_metrics(study, metric_names, directions)
+    params = []
+    if sweep is not None:
+        summary["sweep/run_cap"] = float(sweep.run_cap)
+        with tracker.timed():
+            have = tracker.client.get_run(parent_id).data.params
+        # MLflow refuses to change a param: a resumed sweep writes only the ones its parent does not hold yet
+        params = [Param(k, v) for k, v in parent_params(sweep).items() if k not in have]
+    metrics = [Metric(k, v, now, 0) for k, v in summary.items()]
+    with tracker.timed():
+        tracker.client.log_batch(parent_id, metrics=metrics, params=params)
     if not best:
         return
     mo = len(directions) > 1

@@ -14,7 +14,9 @@ Groups may also be nested (``adapter: {rank: {...}}`` or W&B's ``adapter: {param
 they flatten to the same dotted names, which are also the Optuna param names and MLflow param keys.
 
 Each definition becomes a :class:`Dimension`. Constants are not searched: they are applied to the
-base config like any other override. This module never imports optuna at import time.
+base config like any other override. A trial draws only the parameters its config reads
+(:class:`sweeps.conditional.Plan`): a full fine-tune holds no ``adapter.rank``. This module never imports optuna
+at import time.
 """
 
 from __future__ import annotations

@@ -16,12 +16,14 @@ from flora.config.loading import RENAMED, apply_overrides, config_error, flatten
     trial_config
 from flora.config.online import AGENT_PRESETS, PAPER_FEEDBACK_EVERY, PRESETS, TRAIN_REWARDS, AgentConfig, \
     OnlineConfig
-from flora.config.sections import ADAPTERS, SCHEMES, SELECTORS, AdapterConfig, BankConfig, CotrainConfig, EnvConfig, \
-    EvalConfig, OracleConfig, Psi0Config, QueryConfig, ResourcesConfig, RewardConfig, SchemeConfig, SurfConfig
+from flora.config.sections import ADAPTERS, SCHEMES, SELECTORS, AdapterConfig, BankConfig, ComposeConfig, \
+    CotrainConfig, EnvConfig, \
+    EvalConfig, OracleConfig, Psi0Config, QueryConfig, ResourcesConfig, RewardConfig, SchemeConfig, SurfConfig, \
+    teacher_dict
 from flora.config.trial import METHODS, MODES, TrialConfig
 
 __all__ = ["ADAPTERS", "AGENT_PRESETS", "METHODS", "MODES", "PAPER_FEEDBACK_EVERY", "PRESETS", "RENAMED", "SCHEMES",
-           "SELECTORS", "TRAIN_REWARDS", "AdapterConfig", "AgentConfig", "BankConfig", "CotrainConfig", "EnvConfig",
+           "SELECTORS", "TRAIN_REWARDS", "AdapterConfig", "AgentConfig", "BankConfig", "ComposeConfig", "CotrainConfig", "EnvConfig",
            "EvalConfig", "OnlineConfig", "OracleConfig", "Psi0Config", "QueryConfig", "ResourcesConfig",
            "RewardConfig", "SchemeConfig", "SurfConfig", "TrialConfig", "apply_overrides", "config_error",
-           "flatten", "from_dict", "parse_sets", "to_dict", "trial_config"]
+           "flatten", "from_dict", "parse_sets", "teacher_dict", "to_dict", "trial_config"]

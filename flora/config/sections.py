@@ -19,6 +19,7 @@ SchemeKind = Literal["", "supervised", "surf", "cotrain"]
 Selector = Literal["uniform", "disagreement", "entropy"]
 BankPolicy = Literal["random", "noisy", "agents"]
 Device = Literal["auto", "cpu", "cuda"]  # flora.hardware.DEVICES
+OracleKind = Literal["scripted", "human"]
 ADAPTERS = tuple(a for a in get_args(AdapterKind) if a)
 SCHEMES = tuple(s for s in get_args(SchemeKind) if s)
 SELECTORS = get_args(Selector)
@@ -180,7 +181,22 @@ class QueryConfig:
 
 @dataclass(frozen=True, config=SECTION)
 class OracleConfig:
-    """The B-Pref scripted teacher (docs/reference-notes.md, 'Scripted teacher'); defaults: FLoRA's "mistake"."""
+    """Who labels the trial's pairs: the B-Pref scripted teacher (docs/reference-notes.md, 'Scripted teacher';
+    defaults: FLoRA's "mistake") or a person through the label queue (flora.preferences.human, `flora label
+    serve`). ψ0's original-reward labels always come from the scripted teacher, whatever ``kind`` says."""
+
+    kind: OracleKind = Field(default="scripted", description=(
+        "scripted (the B-Pref teacher below) | human (pairs wait in the label queue for `flora label serve`)"))
+    queue: str = Field(default="", description=(
+        "human: the label queue, a sqlite file or a postgresql:// URL; '' = .flora/labels.sqlite under the working "
+        "directory (the run's or sweep's folder)"))
+    study: str = Field(default="", description=(
+        "human: the trial's name in the label queue; '' = a hash of the trial's config, so a restarted trial "
+        "finds its answers again"))
+    timeout_s: Float = Field(default=3600.0, gt=0.0, description=(
+        "human: seconds a round waits for its answers; pairs unanswered by then count as skipped (and as asked)"))
+    poll_s: Float = Field(default=0.5, gt=0.0, le=60.0, description=(
+        "human: seconds between two looks at the label queue while a round waits"))
 
     beta: Float = Field(default=-1.0, description=(
         "<= 0: rational; > 0: Bradley-Terry sampling with this inverse temperature"))
@@ -192,6 +208,20 @@ class OracleConfig:
     eps_equal: Float = Field(default=0.0, ge=0.0, le=1.0, description=(
         "label 'equal' when segment returns differ by less than eps_equal x the expected return of a segment "
         "(B-Pref)"))
+
+
+# The human oracle's own fields. A scripted trial never reads them (nor ``kind``, whose default it is), so they
+# stay out of every cache key and sweep key of scripted trials: those keys are what they were before the human
+# oracle existed (flora.config.TrialConfig.unread_fields, :func:`teacher_dict`).
+HUMAN_ORACLE_FIELDS = ("kind", "queue", "study", "timeout_s", "poll_s")
+
+
+def teacher_dict(oracle: OracleConfig) -> dict[str, float]:
+    """The scripted teacher's noise model alone, as ``to_dict(oracle)`` gave it before ``kind`` and the human
+    fields existed: what keys ψ0 and D_orig (always labelled by the scripted teacher) in the cache."""
+    import dataclasses
+
+    return {f.name: getattr(oracle, f.name) for f in dataclasses.fields(oracle) if f.name not in HUMAN_ORACLE_FIELDS}
 
 
 @dataclass(frozen=True, config=SECTION)
@@ -214,6 +244,27 @@ class EvalConfig:
             if a < 0:
                 raise ValueError(f"every scale must be >= 0, got {a}")
         return alphas
+
+
+ComposeTraining = Literal["separate", "summed"]
+
+
+@dataclass(frozen=True, config=SECTION)
+class ComposeConfig:
+    """Several styles on one ψ0 (flora.compose): one LoRA adapter per style, composed by weight at inference."""
+
+    styles: str = Field(default="", description=(
+        "comma-separated styles of the task, e.g. walker/height,walker/upright ('' = one style: env.style)"))
+    train: ComposeTraining = Field(default="separate", description=(
+        "separate: one adapter per style, composed with compose.weights | summed: one adapter trained on the "
+        "summed style (the baseline a composition is compared with)"))
+    weights: FloatList = Field(default=(), description=(
+        "composition weights, one per style (a separate-trained composition; () = 1 each); set at evaluation, "
+        "so a weight sweep reuses the trained adapters"))
+
+    @property
+    def style_list(self) -> tuple[str, ...]:
+        return tuple(s.strip() for s in self.styles.split(",") if s.strip())
 
 
 @dataclass(frozen=True, config=SECTION)

@@ -10,8 +10,9 @@ from pydantic.dataclasses import dataclass
 
 from flora import bounds
 from flora.config.online import AgentConfig, OnlineConfig
-from flora.config.sections import (AdapterConfig, BankConfig, EnvConfig, EvalConfig, OracleConfig, Psi0Config,
-                                   QueryConfig, ResourcesConfig, RewardConfig, SchemeConfig)
+from flora.config.sections import (HUMAN_ORACLE_FIELDS, AdapterConfig, BankConfig, ComposeConfig, EnvConfig,
+                                   EvalConfig,
+                                   OracleConfig, Psi0Config, QueryConfig, ResourcesConfig, RewardConfig, SchemeConfig)
 from flora.errors import ConfigError
 from flora.validation import SECTION, Int
 
@@ -56,8 +57,11 @@ class TrialConfig:
     adapter: AdapterConfig = Field(default_factory=AdapterConfig, description="what trains on ψ0")
     scheme: SchemeConfig = Field(default_factory=SchemeConfig, description="how labels are used")
     query: QueryConfig = Field(default_factory=QueryConfig, description="which pairs are asked, and how many")
-    oracle: OracleConfig = Field(default_factory=OracleConfig, description="the scripted B-Pref teacher")
+    oracle: OracleConfig = Field(default_factory=OracleConfig, description=(
+        "who labels: the scripted B-Pref teacher or a person (the label queue)"))
     eval: EvalConfig = Field(default_factory=EvalConfig, description="ground-truth evaluation on held-out segments")
+    compose: ComposeConfig = Field(default_factory=ComposeConfig, description=(
+        "several styles on one ψ0: one adapter per style, composed by weight"))
     resources: ResourcesConfig = Field(default_factory=ResourcesConfig, description="resources per role (Ray)")
     agent: AgentConfig = Field(default_factory=AgentConfig, description="the SAC agent (online trials)")
     online: OnlineConfig = Field(default_factory=OnlineConfig, description="the PEBBLE schedule (online trials)")
@@ -80,8 +84,11 @@ class TrialConfig:
         from flora.envs import registry
 
         spec = registry.spec(self.env.name)
-        _check(not self.env.style or self.env.style in spec.styles, "env.style",
-               f"unknown style {self.env.style!r} for {spec.name}; choose from {list(spec.styles)}")
+        for part in self.env.style.split("+") if self.env.style else ():  # "a+b": the summed style
+            _check(part in spec.styles, "env.style",
+                   f"unknown style {part!r} for {spec.name}; choose from {list(spec.styles)} (or several joined "
+                   "by +, their sum)")
+        self._check_compose(spec)
         _check(not self.bank.agents or self.bank.policy == "agents", "bank.agents",
                f"a snapshot set is only used by policy agents, not {self.bank.policy!r}")
         _check(self.adapter.rank <= self.reward.hidden, "adapter.rank",
@@ -102,6 +109,25 @@ class TrialConfig:
                    f"'scratch' trains a fresh ensemble, which needs the full adapter; method {self.method!r} uses "
                    f"{self.adapter_kind!r}")
         bounds.check_memory(self)  # last: it reads resolved sizes (agent presets, scheme kind)
+
+    def _check_compose(self, spec) -> None:
+        k = self.compose
+        styles = k.style_list
+        if not styles:
+            _check(not k.weights, "compose.weights", "needs compose.styles")
+            return
+        for s in styles:
+            _check(s in spec.styles and "+" not in s, "compose.styles",
+                   f"unknown style {s!r} for {spec.name}; choose from {list(spec.styles)}")
+        _check(len(set(styles)) == len(styles) >= 2, "compose.styles",
+               f"needs at least two different styles, got {k.styles!r}")
+        _check(not k.weights or len(k.weights) == len(styles), "compose.weights",
+               f"needs one weight per style ({len(styles)}), got {len(k.weights)}")
+        _check(self.mode == "offline", "compose.styles", "composition is an offline study (flora adapt, sweeps)")
+        _check(self.adapter_kind == "lora", "compose.styles",
+               f"composes LoRA adapters; method {self.method!r} uses the {self.adapter_kind!r} adapter")
+        _check(not self.env.style, "env.style", "is set by compose.styles in a composition trial; leave it empty")
+        _check(not self.eval.alphas, "eval.alphas", "a composition dials compose.weights instead")
 
     @property
     def adapter_kind(self) -> str:
@@ -131,7 +157,8 @@ class TrialConfig:
         """Dotted fields the resolved method and mode never read: a full fine-tune ignores the LoRA shape
         (``adapter.rank/alpha/targets``), ``scheme.surf.*`` reach only SURF and ``scheme.cotrain.*`` only
         co-training, and an offline trial has no SAC agent and no PEBBLE schedule (``agent.*``, ``online.*``,
-        ``psi0.online_steps``). The one statement of that rule: sweeps collapse grid points that differ only here
+        ``psi0.online_steps``), and a scripted teacher ignores the human oracle's fields (``oracle.kind`` included, its
+        default). The one statement of that rule: sweeps collapse grid points that differ only here
         into one computation, and MLflow params, tracking tags and reports leave these fields out."""
         out: set[str] = set()
         if self.mode == "offline":
@@ -142,4 +169,10 @@ class TrialConfig:
         for section in ("surf", "cotrain"):
             if self.scheme_kind != section:
                 out |= {f"scheme.{section}.{f.name}" for f in dataclasses.fields(getattr(self.scheme, section))}
+        if not self.compose.style_list:  # one style, as before composition existed: the same keys as then
+            out |= {f"compose.{f.name}" for f in dataclasses.fields(self.compose)}
+        elif self.compose.train == "summed":
+            out.add("compose.weights")
+        if self.oracle.kind == "scripted":  # the default: scripted trials keep the keys they had before humans
+            out |= {f"oracle.{name}" for name in HUMAN_ORACLE_FIELDS}
         return frozenset(out)

@@ -28,7 +28,7 @@ class TaskSpec:
     aliases: tuple[str, ...] = ()
 
 
-_MW_STYLES = ("metaworld/hand_x",)
+_MW_STYLES = ("metaworld/hand_x", "metaworld/slow_hand")
 
 TASKS: tuple[TaskSpec, ...] = (
     TaskSpec("walker-walk", "dm_control", 24, 6, 1000, ("walker/height", "walker/upright"), "walker/height", ("walker",)),

@@ -117,6 +117,29 @@ def metaworld_hand_x(model: mujoco.MjModel) -> StyleValue:
     return value
 
 
+def metaworld_slow_hand(model: mujoco.MjModel) -> StyleValue:
+    """``metaworld/slow_hand``: minus the linear speed of the Sawyer ``hand`` body frame, in m/s (0 at rest).
+
+    A second Meta-World style, so that a two-style composition (flora.compose) exists in every suite: where
+    ``metaworld/hand_x`` says *where* the hand should be, this says *how* it should move (gently), which the
+    original task's reward does not ask for (the reference has only the hand-x style: docs/reference-notes.md,
+    'Style rewards'). Read from the physics after the step as every style here:
+    ``mj_objectVelocity`` of the body in the world frame (the velocity of the frame origin ``xpos``, equal to
+    the translational Jacobian of the body times ``qvel``).
+    """
+    import numpy as np
+
+    hand = _id(model, mujoco.mjtObj.mjOBJ_BODY, "hand", "metaworld/slow_hand")
+    vel = np.zeros(6)
+
+    def value(data: mujoco.MjData) -> float:
+        # XBODY: the body frame at xpos, where hand_x reads the hand (BODY would be its centre of mass)
+        mujoco.mj_objectVelocity(model, data, mujoco.mjtObj.mjOBJ_XBODY, hand, vel, 0)
+        return -float(np.sqrt(vel[3] ** 2 + vel[4] ** 2 + vel[5] ** 2))
+
+    return value
+
+
 STYLES: dict[str, StyleBinder] = {
     "walker/height": walker_height,
     "walker/upright": walker_upright,
@@ -124,6 +147,7 @@ STYLES: dict[str, StyleBinder] = {
     "cheetah/rootz": cheetah_rootz,
     "quadruped/torso_height": quadruped_torso_height,
     "metaworld/hand_x": metaworld_hand_x,
+    "metaworld/slow_hand": metaworld_slow_hand,
 }
 
 

@@ -108,6 +108,7 @@ class EnvWorker:
         original = np.empty(T, np.float32)
         success = np.zeros(T, bool)
         style_buf = np.empty((len(task.styles), T), np.float32)
+        qpos = np.empty((T, env.mj()[1].qpos.shape[0]), np.float64)  # what a clip is rendered from (labelling)
         names = task.styles
         obs_buf[0] = obs
         n = T
@@ -118,13 +119,15 @@ class EnvWorker:
             obs_buf[t + 1] = obs
             original[t] = reward
             success[t] = info["success"]
+            qpos[t] = env.mj()[1].qpos  # after the step, as the styles
             styles = info["styles"]
             for i, name in enumerate(names):
                 style_buf[i, t] = styles[name]
             if terminated:  # no task here terminates; kept so a new one cannot corrupt the bank
                 n = t + 1
                 break
-        arrays = dict(obs=obs_buf[:n], next_obs=obs_buf[1:n + 1], act=act[:n], original=original[:n], success=success[:n])
+        arrays = dict(obs=obs_buf[:n], next_obs=obs_buf[1:n + 1], act=act[:n], original=original[:n], success=success[:n],
+                      physics=qpos[:n])
         style_arrays = {name: style_buf[i, :n] for i, name in enumerate(names)}
         for v in list(arrays.values()) + list(style_arrays.values()):
             v.flags.writeable = False

@@ -27,6 +27,7 @@ from flora import cache
 from flora.config import TrialConfig, to_dict, trial_config
 from flora.metrics import MetricSink
 from flora.pretrain import PSI0_ROLE, save_psi0
+from flora.progress import Progress
 from flora.roles import RoleFactory
 
 SCRATCH = "scratch"  # psi0.path value: a freshly initialised ensemble (PEBBLE from scratch)
@@ -50,7 +51,7 @@ def pretrain_config(cfg: TrialConfig) -> TrialConfig:
 
 
 def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-                    progress: bool = False) -> dict[str, Any]:
+                    progress: Progress = False) -> dict[str, Any]:
     """Run :func:`pretrain_config`'s trial and write ψ0, D_orig, the bank and the result into ``out``."""
     from flora.online.trial import OnlineTrial
     from flora.preferences.bank import SegmentBank
@@ -84,7 +85,7 @@ def pretrain_online(cfg: TrialConfig, out: Path, roles: RoleFactory | None = Non
     return result
 
 
-def psi0_online_dir(cfg: TrialConfig, roles: RoleFactory | None = None, progress: bool = False) -> Path:
+def psi0_online_dir(cfg: TrialConfig, roles: RoleFactory | None = None, progress: Progress = False) -> Path:
     """ψ0 for an online trial with an empty ``psi0.path``: pretrained once, then cached by content hash."""
     pcfg = pretrain_config(cfg)
     key = cache.key_of("psi0-online", PSI0_LAYOUT, to_dict(pcfg))

@@ -29,7 +29,6 @@ training env, whose RNG stream it would shift) and logs
 from __future__ import annotations
 
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -48,6 +47,8 @@ from flora.loop import PreferenceLoop, RecentEpisodes, round_sizes
 from flora.metrics import MetricSink, NullSink
 from flora.online import checkpoint as ckpt
 from flora.online.pretrain import SCRATCH, psi0_online_dir
+from flora.pretrain import PSI0_ROLE
+from flora.progress import Meter, Progress
 from flora.rewards.checkpoint import resolve_psi0
 from flora.roles import InlineRoles, LearnerSpec, Oracle, OracleSpec, RewardLearner, RoleFactory, WorkerSpec
 from flora.seeding import Streams
@@ -75,7 +76,7 @@ class OnlineTrial:
     oracle: Oracle | None
 
     def __init__(self, cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-                 progress: bool = False, run_dir: str | Path | None = None, resume: bool = False,
+                 progress: Progress = False, run_dir: str | Path | None = None, resume: bool = False,
                  role: str = "trial"):
         self.cfg, self.roles, self.sink = cfg, roles or InlineRoles(), sink or NullSink()
         # Every stream is keyed by (cfg.seed, role): ψ0's PEBBLE run passes role "psi0", so a trial at seed 0
@@ -309,10 +310,8 @@ class OnlineTrial:
         self._build()
         if self.resume:
             self._restore()
-        from tqdm import tqdm
-
-        bar = tqdm(total=c.online.steps, initial=self.step, desc=f"train {self.spec.name}", unit="step",
-                   file=sys.stderr, disable=not self.progress, mininterval=1.0)
+        stage = f"{'pretrain ψ0' if self.streams.role == PSI0_ROLE else 'train'} {self.spec.name}"
+        bar = Meter(self.progress, stage, c.online.steps, unit="step", initial=self.step, every=1000)
         ckpt_every = c.online.checkpoint_every or c.online.eval_every
         next_ckpt = (self.step // ckpt_every + 1) * ckpt_every
         sac_acc: dict[str, float] = {}
@@ -386,6 +385,13 @@ class OnlineTrial:
             from flora.trial import REWARD_STATE
 
             result[REWARD_STATE] = self.learner.reward_state()  # numpy: stored as a checkpoint, not as JSON
+        from flora.envs.video import POLICY_STATE
+
+        if self.run_dir is None and self.streams.role != PSI0_ROLE:
+            # The final actor, for a sweep to log as policy/seed<k> (its report's clips). A run with a run
+            # directory already keeps it in its checkpoint (flora render --run), and ψ0's PEBBLE run is no policy
+            # anyone watches; numpy, stored as files, not as JSON.
+            result[POLICY_STATE] = self.agent.actor_numpy()
         for role in [self.learner, self.oracle, self.workers]:
             if role is not None:
                 self.roles.release(role)
@@ -393,7 +399,7 @@ class OnlineTrial:
 
 
 def run_online_trial(cfg: TrialConfig, roles: RoleFactory | None = None, sink: MetricSink | None = None,
-                     progress: bool = False, run_dir: str | Path | None = None, resume: bool = False) -> dict[str, Any]:
+                     progress: Progress = False, run_dir: str | Path | None = None, resume: bool = False) -> dict[str, Any]:
     """One online trial; see :class:`OnlineTrial`."""
     return OnlineTrial(cfg, roles, sink, progress, run_dir, resume).run()
 

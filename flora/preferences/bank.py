@@ -6,6 +6,7 @@ and in step order:
   obs, next_obs (N, D_o) float32 | act (N, D_a) float32 | original (N,) float32
   styles: name -> (N,) float32 (every style of the task, from physics after the step)
   success (N,) bool | episode (N,) int64 id | step (N,) int64 index within its episode
+  physics (N, nq) float64, optional: MuJoCo qpos after each step (what the labelling page renders clips from)
   meta: provenance (env, seed, policy, steps, package versions, created time, ...)
 
 It is saved as one ``.npz`` (no pickles) written atomically, sampled into segments, pairs and
@@ -19,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import sys
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple, Sequence, cast
@@ -32,6 +32,7 @@ from flora.files import atomic_write
 from flora.types import PairBatch, SegmentBatch, Trajectory
 
 if TYPE_CHECKING:
+    from flora.progress import Progress
     from flora.roles import EnvWorker as EnvWorkerRole, WorkerGroup
 
 _STEP_ARRAYS = ("obs", "next_obs", "act", "original", "success", "episode", "step")
@@ -60,7 +61,7 @@ class SegmentBank:
 
     def __init__(self, obs: np.ndarray, next_obs: np.ndarray, act: np.ndarray, original: np.ndarray,
                  styles: dict[str, np.ndarray], success: np.ndarray, episode: np.ndarray, step: np.ndarray,
-                 meta: dict[str, Any]):
+                 meta: dict[str, Any], physics: np.ndarray | None = None):
         arrays = dict(obs=obs, next_obs=next_obs, act=act, original=original, success=success, episode=episode, step=step)
         for name, a in arrays.items():
             arrays[name] = _frozen(a, _DTYPES[name])
@@ -69,6 +70,9 @@ class SegmentBank:
         self.episode, self.step = arrays["episode"], arrays["step"]
         self.styles = {k: _frozen(v, np.float32) for k, v in styles.items()}
         self.meta = dict(meta)
+        # optional (N, nq) float64 qpos after each step: only clips of the labelling page read it; banks collected
+        # before it existed load without it (no clips) and keep their content hash
+        self.physics = None if physics is None else _frozen(physics, np.float64)
         self._validate()
 
     # -- construction ---------------------------------------------------------------------------
@@ -88,7 +92,8 @@ class SegmentBank:
                    {n: cat(lambda t, n=n: t.styles[n]) for n in names},
                    cat(lambda t: t.success if t.success is not None else np.zeros(len(t), bool)),
                    _ro(np.repeat(np.arange(len(trajs), dtype=np.int64), lengths)),
-                   _ro(np.concatenate([np.arange(n, dtype=np.int64) for n in lengths])), meta)
+                   _ro(np.concatenate([np.arange(n, dtype=np.int64) for n in lengths])), meta,
+                   physics=cat(lambda t: t.physics) if all(t.physics is not None for t in trajs) else None)
 
     def _validate(self) -> None:
         n = len(self.original)
@@ -102,6 +107,9 @@ class SegmentBank:
         for name, v in self.styles.items():
             if v.shape != (n,):
                 raise DataError(f"style array {name!r} has shape {v.shape}, expected ({n},)")
+        if self.physics is not None and (self.physics.ndim != 2 or len(self.physics) != n
+                                         or not np.isfinite(self.physics).all()):
+            raise DataError(f"array 'physics' must be ({n}, nq) and finite, got shape {self.physics.shape}")
         # NaN/inf or absurd values would train a NaN ψ0 and get cached; refused wherever a bank is built or read
         check_segments(f"bank of {self.env}", {"obs": self.obs, "next_obs": self.next_obs, "act": self.act,
                                                "original": self.original,
@@ -139,9 +147,15 @@ class SegmentBank:
         return np.add.reduceat(values.astype(np.float64), self._ep_start)
 
     def _style(self, style: str) -> np.ndarray:
-        if style not in self.styles:
-            raise DataError(f"bank of {self.env} has no style {style!r}; it has {sorted(self.styles)}")
-        return self.styles[style]
+        """A style's per-step values; ``"a+b"`` is the sum of styles a and b (the summed style a single adapter is
+        trained on when compared with a composition of one adapter per style, flora.compose)."""
+        parts = style.split("+")
+        for part in parts:
+            if part not in self.styles:
+                raise DataError(f"bank of {self.env} has no style {part!r}; it has {sorted(self.styles)}")
+        if len(parts) == 1:
+            return self.styles[style]
+        return np.asarray(np.sum([self.styles[p] for p in parts], axis=0), dtype=np.float32)
 
     # -- persistence ----------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
@@ -151,6 +165,8 @@ class SegmentBank:
         arrays = {k: getattr(self, k) for k in _STEP_ARRAYS}
         arrays |= {f"style_{i}": self.styles[n] for i, n in enumerate(names)}
         arrays |= {"style_names": np.array(names, dtype=str), "meta": np.array(json.dumps(self.meta, sort_keys=True))}
+        if self.physics is not None:
+            arrays["physics"] = self.physics
         return atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
@@ -180,6 +196,7 @@ class SegmentBank:
                 arrays = {k: _ro(z[k]) for k in _STEP_ARRAYS}
                 styles = {n: _ro(z[f"style_{i}"]) for i, n in enumerate(names)}
                 meta = json.loads(str(z["meta"]))
+                physics = _ro(z["physics"]) if "physics" in files else None
         except DataError:
             raise
         except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, OSError, JSONDecodeError...
@@ -194,7 +211,7 @@ class SegmentBank:
         if task_widths:
             _check_widths(path, have, arrays["obs"], arrays["act"])
         try:
-            return cls(**arrays, styles=styles, meta=meta)
+            return cls(**arrays, styles=styles, meta=meta, physics=physics)
         except DataError as exc:
             raise DataError(f"bank file {path}: {exc}") from None
 
@@ -202,6 +219,8 @@ class SegmentBank:
         """sha256 hex of every array (name, dtype, shape, bytes) and the meta without its time stamp."""
         h = hashlib.sha256()
         items = [(k, getattr(self, k)) for k in _STEP_ARRAYS] + [(f"style:{k}", self.styles[k]) for k in sorted(self.styles)]
+        if self.physics is not None:  # only when present: a bank without it hashes exactly as before it existed
+            items.append(("physics", self.physics))
         for name, a in items:
             h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
             h.update(np.ascontiguousarray(a).tobytes())
@@ -209,13 +228,25 @@ class SegmentBank:
         h.update(json.dumps(stable, sort_keys=True, default=str).encode())
         return h.hexdigest()
 
+    def episode_rows(self, episode: int) -> np.ndarray:
+        """Row indices of episode id ``episode`` (ids survive :meth:`split`), in step order.
+
+        Raises:
+          DataError: no such episode.
+        """
+        pos = np.flatnonzero(self._ep_id == episode)
+        if len(pos) == 0:
+            raise DataError(f"bank of {self.env} has no episode {episode}")
+        start = int(self._ep_start[pos[0]])
+        return np.arange(start, start + int(self._ep_len[pos[0]]))
+
     # -- subsets and sampling -------------------------------------------------------------------
     def _take_episodes(self, positions: np.ndarray, meta: dict[str, Any]) -> "SegmentBank":
         rows = np.concatenate([np.arange(s, s + n) for s, n in zip(self._ep_start[positions], self._ep_len[positions])])
         take = lambda a: _ro(a[rows])  # noqa: E731  (fresh arrays: no defensive copy needed)
         return SegmentBank(take(self.obs), take(self.next_obs), take(self.act), take(self.original),
                            {k: take(v) for k, v in self.styles.items()}, take(self.success), take(self.episode),
-                           take(self.step), meta)
+                           take(self.step), meta, physics=None if self.physics is None else take(self.physics))
 
     def split(self, holdout: float, rng: np.random.Generator) -> tuple["SegmentBank", "SegmentBank"]:
         """(train, held-out) banks by whole episodes; round(holdout * E) episodes (>= 1) are held out.
@@ -421,7 +452,7 @@ def policy_key(env: str, policy: str, agents: str = "") -> str:
 
 def collect_bank(env_name: str, steps: int, policy: str, seed: int,
                  workers: WorkerGroup | Sequence[EnvWorkerRole] | None = None,
-                 progress: bool = True, agents: str = "") -> SegmentBank:
+                 progress: Progress = True, agents: str = "") -> SegmentBank:
     """Collect a bank of ``steps`` env steps of behaviour policy ``policy``.
 
     Args:
@@ -429,8 +460,9 @@ def collect_bank(env_name: str, steps: int, policy: str, seed: int,
         ``agents`` (:class:`flora.preferences.policies.AgentMixturePolicy`).
       seed: base seed of the chunk plan. workers: a :class:`flora.roles.WorkerGroup` (a trial's env workers,
         local or on Ray) or a list of objects with ``collect(steps, policy, seed)`` (default: one local
-        ``EnvWorker(env_name, seed, 0)``). progress: tqdm bar
-        on stderr. agents: policy ``agents`` only: a snapshot set directory, visible to every worker
+        ``EnvWorker(env_name, seed, 0)``). progress: where the env steps done are reported
+        (:data:`flora.progress.Progress`: True is a tqdm bar on stderr). agents: policy ``agents`` only: a
+        snapshot set directory, visible to every worker
         ("" = the set shipped for the task, which each worker finds in its own install).
 
     The result depends only on the arguments: never on the number of workers, their seeds or timing
@@ -440,10 +472,9 @@ def collect_bank(env_name: str, steps: int, policy: str, seed: int,
       ConfigError: unknown env (key ``env``) or policy (key ``policy``), steps <= 0 (key ``steps``), or
         ``agents`` with another policy (key ``agents``). DataError: a bad snapshot set.
     """
-    from tqdm import tqdm
-
     from flora.envs.worker import EnvWorker
     from flora.preferences.policies import AGENTS, policy_kinds
+    from flora.progress import work
     from flora.roles import LocalWorkers
 
     env = _canonical_env(env_name)
@@ -471,10 +502,10 @@ def collect_bank(env_name: str, steps: int, policy: str, seed: int,
 
     plan = plan_episodes(steps, registry.spec(env).episode_len, seed)
     try:
-        with tqdm(total=steps, desc=f"collect {env}", unit="step", file=sys.stderr, disable=not progress) as bar:
+        with work(progress, f"collect {env}", steps, unit="step") as meter:
             # one call per episode, episode j on worker j % n; remote workers run them all at once
             results = group.foreach("collect", [(j % len(group), (n, wire, s)) for j, (n, s) in enumerate(plan)],
-                                    on_result=lambda k, _: bar.update(plan[k][0]))
+                                    on_result=lambda k, _: meter.update(plan[k][0]))
     finally:
         if own:
             group.release()

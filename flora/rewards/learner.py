@@ -28,8 +28,9 @@ import torch
 from flora.config import AdapterConfig, RewardConfig, SchemeConfig, TrialConfig
 from flora.hardware import bf16_on, resolve_device
 from flora.rewards.adapters import Adapter, make_adapter
+from flora.rewards.adapters.base import adapted_state
 from flora.rewards.bradley_terry import pair_logits
-from flora.rewards.nets import RewardEnsemble, unwrap_linear
+from flora.rewards.nets import RewardEnsemble
 from flora.rewards.schemes import FitContext, TrainingScheme, make_scheme
 from flora.rewards.schemes.base import pairs_per_chunk
 from flora.seeding import child_seed, make_rng
@@ -152,15 +153,7 @@ class RewardLearner:
         delta, computed as :meth:`LoRALinear.merge` adds it (so a model loaded from these weights scores exactly
         as this learner's merged one); a full adapter's weights as they are."""
         self._unmerge()
-        out: dict[str, np.ndarray] = {}
-        with torch.no_grad():
-            for key, mod in self.ensemble.linear_slots().items():
-                lin = unwrap_linear(mod)
-                delta = getattr(mod, "delta_weight", None)
-                weight = lin.weight + delta() if callable(delta) else lin.weight
-                out[f"{key}.weight"] = weight.detach().cpu().numpy().copy()
-                out[f"{key}.bias"] = lin.bias.detach().cpu().numpy().copy()
-        return out
+        return adapted_state(self.ensemble)
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
         self._unmerge()

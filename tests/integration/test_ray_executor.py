@@ -69,8 +69,21 @@ def test_inline_and_ray_give_bitwise_identical_results(ray_local, flora_cache, t
     assert ray_result["reward_state"].keys() == inline["reward_state"].keys()
     for k, w in inline["reward_state"].items():
         np.testing.assert_array_equal(ray_result["reward_state"][k], w, err_msg=k)
-    # Progress arrives in order, all of it before the outcome, and equals what the inline sink saw.
-    assert same([(s, m) for _, s, m in reports], sink.items)
+    # Progress arrives in order, all of it before the outcome, and equals what the inline sink saw; the Ray
+    # trial's empty cache also made it report its two builds, first to last, on the same channel.
+    from orchestration.executors import split_work
+
+    split = [(s, *split_work(m)) for _, s, m in reports]
+    assert same([(s, m) for s, _, m in split if m], sink.items)
+    builds: dict[str, list] = {}
+    for _, work, _ in split:
+        for stage, (done, total) in work.items():
+            builds.setdefault(stage.split()[0], []).append((done, total))
+    assert sorted(builds) == ["collect", "pretrain"]
+    for stage, seen in builds.items():
+        total = seen[0][1]
+        assert seen[0] == (0, total) and seen[-1] == (total, total), (stage, seen)
+        assert [d for d, _ in seen] == sorted(d for d, _ in seen), (stage, seen)
     assert {k for k, _, _ in reports} == {"same-seed"}
     assert set(ray_result["orchestration"]) >= {"start", "calls", "pg_wait_s"}
     assert live_flora_pgs() == []

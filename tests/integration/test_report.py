@@ -210,6 +210,7 @@ def test_report_of_a_finished_sweep(sweep, tmp_path, capsys):
     for reason in ("no online metrics in this sweep", "the sweep does not vary adapter.rank",
                    "the sweep does not vary adapter.alpha", "no alpha dial in this sweep"):
         assert reason in page and reason in md
+    assert "id=clips" not in page and "Policy clips" not in md and not (out / "clips").exists()  # offline
     pareto = _table(md, "Pareto set")
     assert {_link(r[0])[0] for r in pareto} == {f"#{t.number}" for t in optuna.load_study(
         study_name=NAME, storage=sweep.storage).best_trials}
@@ -378,3 +379,110 @@ def test_empty_and_unknown_sweeps_say_so(sweep, tmp_path, capsys, monkeypatch):
 
     (tmp_path / "a-file").write_text("")
     assert _report(stores, tmp_path / "a-file") == 2
+
+
+# ---------------------------------------------------------------------------------------------------- clips
+class _Artifact:
+    def __init__(self, path: str, is_dir: bool):
+        self.path, self.is_dir = path, is_dir
+
+
+class _PolicyStore:
+    """The two MLflow calls dashboards/clips.py makes: which policy/seed<k> a run logged, and a download."""
+
+    def __init__(self, seeds: dict[str, list[int]]):
+        self.seeds, self.downloads = seeds, []
+
+    def list_artifacts(self, run_id, path):
+        assert path == "policy"
+        return [_Artifact(f"policy/seed{k}", True) for k in self.seeds.get(run_id, [])] + [_Artifact("policy/x", False)]
+
+    def download_artifacts(self, run_id, path, dst):
+        self.downloads.append((run_id, path))
+        folder = Path(dst) / path.rsplit("/", 1)[1]
+        folder.mkdir(parents=True)
+        return str(folder)
+
+
+def _online_trial(number: int, run_id: str, method: str, style_return: float):
+    from dashboards.tables import TrialRecord
+
+    result = {"mode": "online", "style": "walker/upright", "metrics": {"eval/style_return": style_return}}
+    return TrialRecord(number, run_id, f"t{number:04d}", "FINISHED", {"method": method, "env": "walker-walk",
+                                                                        "flora.state": "COMPLETE"}, {}, [result])
+
+
+def _online_data(trials):
+    from types import SimpleNamespace
+
+    from dashboards.report import SweepData
+
+    parent = SimpleNamespace(info=SimpleNamespace(run_id="parent"))
+    return SweepData("online-test", "sqlite:///x.db", "1", "flora/walker-walk/online-test", parent, list(trials),
+                     ["eval/style_return"], ["maximize"], spec={"mode": "online"})
+
+
+def _fake_render(calls):
+    def render(policy_dir, mp4, stats):
+        calls.append(policy_dir.name)
+        mp4.write_bytes(b"\x00\x00\x00\x18ftypmp42")  # never decoded here: the browser test plays real ones
+        stats.write_text(json.dumps({"returns": {"original": 12.25, "walker/upright": 30.5, "walker/height": 1.0},
+                                     "fps": 40, "steps": 80}))
+        return None
+    return render
+
+
+def test_clips_best_trial_per_method_cached_by_run_id(tmp_path, monkeypatch):
+    from dashboards import clips
+
+    monkeypatch.setattr(clips, "unavailable", lambda: None)
+    trials = [_online_trial(0, "run-a", "flora", 5.0), _online_trial(1, "run-b", "flora", 9.0),
+              _online_trial(2, "run-c", "finetune", 1.0)]
+    store, calls = _PolicyStore({"run-a": [0], "run-b": [2, 1], "run-c": [0]}), []
+    made = clips.make_clips(_online_data(trials), tmp_path, store, _fake_render(calls))
+    # flora's best trial is #1 (higher style return), rendered from its lowest logged seed; finetune's only trial
+    assert [(c.method, c.trial, c.seed) for c in made.clips] == [("flora", 1, 1), ("finetune", 2, 0)]
+    assert calls == ["seed1", "seed0"] and not made.missing
+    assert made.clips[0].path == tmp_path / "clips" / "run-b-seed1.mp4"
+    assert made.clips[0].caption == ("walker-walk, trial #1 seed 1: original return 12.2, walker/upright return 30.5 "
+                                     "over 80 steps (2.0 s; episode seed 0)")
+    # a second report renders nothing (nor downloads): the clips and their returns come from the cache
+    again = clips.make_clips(_online_data(trials), tmp_path, store, lambda *a: pytest.fail("rendered again"))
+    assert again.clips == made.clips and len(store.downloads) == 2
+    # a clip whose sidecar is gone (an interrupted report) is rendered again, and only that one
+    (tmp_path / "clips" / "run-c-seed0.json").unlink()
+    clips.make_clips(_online_data(trials), tmp_path, store, _fake_render(calls))
+    assert calls == ["seed1", "seed0", "seed0"]
+
+
+def test_clips_say_why_they_are_missing_and_the_page_still_builds(tmp_path, monkeypatch):
+    from dashboards import clips
+    from dashboards.report import Report, write_pages
+
+    monkeypatch.chdir(tmp_path)  # report._clips opens an MlflowClient on the data's (relative) sqlite URI
+    trials = [_online_trial(0, "run-a", "flora", 5.0), _online_trial(1, "run-b", "finetune", 1.0)]
+    data = _online_data(trials)
+    monkeypatch.setattr(clips, "unavailable", lambda: "no clips: rendering needs imageio-ffmpeg (pip install x)")
+    made = clips.make_clips(data, tmp_path, _PolicyStore({"run-a": [0], "run-b": [0]}), _fake_render([]))
+    assert made.clips == [] and made.missing == ["no clips: rendering needs imageio-ffmpeg (pip install x)"]
+    rep = Report(data, tmp_path, clips=made)
+    write_pages(rep)
+    page, md = (tmp_path / "index.html").read_text(), (tmp_path / "report.md").read_text()
+    assert "<section id=clips>" in page and "<video" not in page
+    assert page.count("rendering needs imageio-ffmpeg") == 1 and "rendering needs imageio-ffmpeg" in md
+
+    monkeypatch.setattr(clips, "unavailable", lambda: None)
+    failing = clips.make_clips(data, tmp_path, _PolicyStore({"run-a": [0]}), lambda *a: "EGL: no display")
+    assert failing.missing == ["flora on walker-walk: no clip (EGL: no display)",
+                               "finetune on walker-walk: trial #1 logged no policy (policy/seed<k>)"]
+    assert not list((tmp_path / "clips").glob("*.json"))  # nothing cached for a failed render
+
+    def broken(*_a, **_k):
+        raise RuntimeError("the tracking server went away")
+
+    monkeypatch.setattr(clips, "make_clips", broken)
+    from dashboards.report import _clips
+
+    assert _clips(data, tmp_path).missing == ["no clips: RuntimeError: the tracking server went away"]
+    data.spec, data.trials[0].results[0]["mode"], data.trials[1].results[0]["mode"] = {}, "offline", "offline"
+    assert _clips(data, tmp_path) is None  # an offline sweep has no clips section

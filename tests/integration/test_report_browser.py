@@ -7,7 +7,10 @@ is reported, the report directory is served by ``python -m http.server`` and the
 * the report: every ``<img>`` on the page was fetched with HTTP 200 (from the server's request log), the
   tables are in the DOM, the screenshot is a non-blank PNG;
 * the MLflow UI (a JS app, so ``--virtual-time-budget``): the experiment's runs page shows the parent
-  run ``sweep:<name>``; the REST API lists its two child runs and the report artifacts.
+  run ``sweep:<name>``; the REST API lists its two child runs and the report artifacts;
+* the clips of an online sweep (the smallest online trial the tests run, two methods, one seed): a probe page
+  beside the report frames it and reads each ``<video>``'s readyState and size, so a clip counts only when
+  Chromium decoded its first frame (Debian's chromium plays H.264 MP4).
 
 Screenshots stay in the test's tmp dir and are copied to ``$FLORA_TEST_ARTIFACTS`` when set. Every
 process the test starts is stopped by its process-group id. Chromium is required (CI installs it with
@@ -136,10 +139,14 @@ def _keep(paths: list[Path]) -> None:
                 shutil.copy(p, Path(dest) / p.name)
 
 
-def test_report_and_mlflow_ui_render_in_chromium(tmp_path, tmp_path_factory, monkeypatch):
+def _need_chromium() -> None:
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} not found: the browser test needs Debian's chromium "
                     "(apt-get update && apt-get install -y chromium)")
+
+
+def test_report_and_mlflow_ui_render_in_chromium(tmp_path, tmp_path_factory, monkeypatch):
+    _need_chromium()
     # Same cache as test_report.py (same tiny bank and ψ0): built once per session.
     monkeypatch.setenv("FLORA_CACHE", str(tmp_path_factory.getbasetemp() / "flora-report-cache"))
     monkeypatch.chdir(tmp_path)
@@ -200,3 +207,89 @@ def test_report_and_mlflow_ui_render_in_chromium(tmp_path, tmp_path_factory, mon
         assert proc.poll() is not None, f"pid {proc.pid} still running"
         with pytest.raises(ProcessLookupError):
             os.killpg(proc.pid, 0)  # nothing left in its process group
+
+
+# Two online trials of the tests' smallest online size (tests/conftest.py TINY_ONLINE, 600 steps as in
+# test_render.py): enough for a logged final actor per method, which is all the clips need.
+CLIPS_NAME = "clips-browser"
+CLIPS_SPEC = f"""
+name: {CLIPS_NAME}
+mode: online
+method: grid
+seed: 0
+metrics:
+  - {{name: eval/style_return, goal: maximize}}
+parameters:
+  method: {{values: [flora, finetune]}}
+base:
+  env: {{name: walker-walk, style: walker/upright}}
+  psi0: {{path: authors/walker}}
+  bank: {{steps: 2000}}
+  eval: {{pairs: 100, epic_transitions: 100, epic_action_samples: 4}}
+  agent: {{hidden: 32, batch: 32}}
+  query: {{budget: 4, rounds: 2, large_batch: 2}}
+  online: {{steps: 600, seed_steps: 200, unsup_steps: 100, feedback_every: 100, eval_every: 600, eval_episodes: 1,
+           query_episodes: 5, label_every: 50}}
+seeds: [0]
+"""
+# Same origin as the report, so its script may read the framed page's <video> elements (the report has no script).
+PROBE = """<!doctype html><html><body><pre id=probe>pending</pre>
+<iframe id=report src="index.html" style="width:1400px;height:2200px"></iframe>
+<script>
+setInterval(function () {
+  var out = document.getElementById("probe");
+  try {
+    var videos = document.getElementById("report").contentDocument.querySelectorAll("#clips video");
+    out.textContent = JSON.stringify(Array.prototype.map.call(videos, function (v) {
+      return {src: v.getAttribute("src"), ready: v.readyState, width: v.videoWidth, height: v.videoHeight,
+              error: v.error ? v.error.code : null, muted: v.muted, loop: v.loop, controls: v.controls};
+    }));
+  } catch (e) { out.textContent = "error " + e; }
+}, 100);
+</script></body></html>
+"""
+
+
+def test_online_report_clips_play_in_chromium(tmp_path, tmp_path_factory, monkeypatch):
+    _need_chromium()
+    monkeypatch.setenv("FLORA_CACHE", str(tmp_path_factory.getbasetemp() / "flora-report-cache"))
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "spec.yaml").write_text(CLIPS_SPEC)
+    tracking, storage = f"sqlite:///{tmp_path}/mlflow.db", f"sqlite:///{tmp_path}/optuna.db"
+    assert sweep_main(["sweep", "run", str(tmp_path / "spec.yaml"), "--inline", "--storage", storage,
+                       "--tracking-uri", tracking]) == 0
+    out = tmp_path / "report"
+    assert report_main(["report", CLIPS_NAME, "--out", str(out), "--tracking-uri", tracking, "--storage", storage,
+                        "--no-log"]) == 0
+    page = html.unescape((out / "index.html").read_text())
+    clips = sorted(re.findall(r'<video src="(clips/[^"]+\.mp4)"', page))
+    assert len(clips) == 2, f"one clip per method, got {clips}: {re.findall(r'<p class=skip>([^<]*)', page)}"
+    for method in ("flora", "finetune"):
+        assert re.search(rf"<figcaption><b>{method}\.</b> walker-walk, trial #\d seed 0: original return "
+                         r"-?\d+\.\d, walker/upright return -?\d+\.\d over 80 steps", page), method
+    (out / "probe.html").write_text(PROBE)
+
+    port = _free_port()
+    web = _start([sys.executable, "-m", "http.server", str(port), "--bind", "127.0.0.1", "--directory", str(out)],
+                 tmp_path / "http-server.log")
+    shot = tmp_path / "report-clips.png"
+    try:
+        url = f"http://127.0.0.1:{port}/probe.html"
+        _wait_http(url, web, tmp_path / "http-server.log", 30)
+        dom = _chromium(url, shot, tmp_path / "chrome-clips", "--virtual-time-budget=10000",
+                        "--autoplay-policy=no-user-gesture-required")
+        probe = html.unescape(re.search(r'<pre id="probe">(.*?)</pre>', dom, re.S).group(1))
+        assert probe.startswith("["), probe
+        videos = json.loads(probe)
+        assert sorted(v["src"] for v in videos) == clips
+        for v in videos:  # HAVE_CURRENT_DATA or better: the browser decoded the clip, at its size
+            assert v["error"] is None and v["ready"] >= 2 and (v["width"], v["height"]) == (160, 120), v
+            assert v["muted"] and v["loop"] and v["controls"], v
+        fetched = set(re.findall(r'"GET /(clips/[^ ]+\.mp4) HTTP/1\.[01]" 200',
+                                 (tmp_path / "http-server.log").read_text()))
+        assert fetched == set(clips)
+        _assert_screenshot(shot)
+    finally:
+        _stop(web)
+        _keep([shot])
+    assert web.poll() is not None

@@ -47,6 +47,14 @@ def test_bundled_spec_smoke(path, tmp_path, cache, mlflow_template, monkeypatch,
     study = optuna.load_study(study_name=name, storage=make_storage(f"sqlite:///{tmp_path}/optuna.db"))
     assert [t.state for t in study.trials] == [TrialState.COMPLETE] * 2
     _check_layout(MlflowClient(f"sqlite:///{tmp_path}/mlflow.db"), name, study, spec, online, tmp_path, monkeypatch)
+    if "compose" in spec.get("base", {}):  # a composition sweep's report: its own table (and figure)
+        from dashboards.report import build_report
+
+        build_report(name, tmp_path / "report", f"sqlite:///{tmp_path}/mlflow.db", f"sqlite:///{tmp_path}/optuna.db")
+        md = (tmp_path / "report" / "report.md").read_text()
+        assert "## Style composition" in md and "| ψ0" in md, md[:2000]
+        for style in spec["base"]["compose"]["styles"].split(","):
+            assert f"acc {style}" in md
     if online:  # the report on the online tier: it draws the eval curves from this real sweep
         from dashboards.report import build_report
 
@@ -108,10 +116,36 @@ def _check_layout(client: MlflowClient, name: str, study, spec: dict, online: bo
         # exactly the params the trial read: the LoRA shape only for LoRA, no SAC or PEBBLE field offline
         assert ("adapter.rank" in run.data.params) == (run.data.tags["adapter"] == "lora")
         assert not [k for k in run.data.params if k.startswith(("agent.", "online.")) or k == "psi0.online_steps"]
+        if "flora.reused_from" in run.data.tags:  # its source's finals, not a computation of its own
+            continue
         history = client.get_metric_history(run.info.run_id, "pref/labels_used")
-        assert [m.step for m in history] == [int(m.value) for m in history] == [10, 20], "step = labels used"
-        if tmp_path is not None and "flora.reused_from" not in run.data.tags:
+        steps = [m.step for m in history]
+        assert steps == [int(m.value) for m in history], "step = labels used"
+        if "compose.styles" in run.data.params:  # each style adapter's rounds in turn (flora.compose)
+            assert steps == sorted(steps) and steps[-1] == run.data.metrics["final/labels_used"] == 40
+            _reload_style_adapters(client, run, spec, tmp_path / f"a{t.number}")
+        else:
+            assert steps == [10, 20]
+        if tmp_path is not None:
             _reload_adapted_reward(client, run, tmp_path / f"t{t.number}", monkeypatch)
+
+
+def _reload_style_adapters(client, run, spec: dict, tmp_path) -> None:
+    """A composition trial's adapters are artifacts adapters/seed<k>/<style>, each bound to the sweep's ψ0."""
+    from flora.errors import DataError
+    from flora.rewards.identity import psi0_digest, resolve_psi0
+    from flora.rewards.style_adapters import load_style_adapter
+
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    (seed_dir,) = [a.path for a in client.list_artifacts(run.info.run_id, "adapters")]
+    local = Path(client.download_artifacts(run.info.run_id, seed_dir, str(tmp_path)))
+    digest = psi0_digest(resolve_psi0(spec["base"]["psi0"]["path"]))
+    loaded = [load_style_adapter(d, digest) for d in sorted(local.iterdir())]
+    styles = spec["base"]["compose"]["styles"].split(",")
+    want = ["+".join(styles)] if run.data.params["compose.train"] == "summed" else styles
+    assert sorted(a.name for a in loaded) == sorted(want)
+    with pytest.raises(DataError, match="trained on ψ0"):
+        load_style_adapter(sorted(local.iterdir())[0], "0" * 64)
 
 
 def _reload_adapted_reward(client, run, tmp_path, monkeypatch) -> None:

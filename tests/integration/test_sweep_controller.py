@@ -270,3 +270,46 @@ def test_an_undefined_objective_says_why():
     assert "0.424" in why and "psi0.queries" in why and "bank.steps" in why
     assert "pref_acc/target" in _undefined_why("style_gain", [{"psi0": {"metrics": {"pref_acc/target": 0.5}}}])
     assert _undefined_why("pref_acc/target", [{}]) == ""
+
+
+def test_a_trials_build_progress_is_shown_never_logged(stores, monkeypatch):
+    """A trial's bank/ψ0 builds report on the metric channel (orchestration.executors.work_reporter): the
+    controller shows them on its bar and keeps them out of MLflow and the pruner."""
+    from flora.progress import work
+    from orchestration.executors import work_reporter
+
+    def building_trial(config: dict, sink=None) -> dict:
+        with work(work_reporter(sink, every_s=0.0), "collect walker-walk", 3000, unit="step") as meter:
+            for _ in range(3):
+                meter.update(1000)
+        return stub_trial(config, sink)
+
+    shown = []
+    original = SweepController._show_work
+    monkeypatch.setattr(SweepController, "_show_work",
+                        lambda self, number, w: (shown.append((number, dict(w))), original(self, number, w))[-1])
+    storage, tracking = stores
+    spec = {"name": "builds", **SO, "method": "grid", "parameters": {"adapter.rank": {"values": [4]}},
+            "early_terminate": {"type": "hyperband", "min_iter": 20, "metric": "reward/train_acc", "goal": "maximize"}}
+    sweep = parse_spec(spec)
+    result = SweepController(sweep, storage, tracking, InlineExecutor(run=building_trial), progress=False).run()
+    client = MlflowClient(tracking)
+    (run,) = _children(client, result)
+    assert not [k for k in run.data.metrics if k.startswith("work/")]
+    assert "reward/train_acc" in run.data.metrics
+    assert [w["collect walker-walk"] for _, w in shown] == [(0, 3000), (1000, 3000), (2000, 3000), (3000, 3000)]
+    (t,) = optuna.load_study(study_name=sweep.name, storage=make_storage(storage)).trials
+    assert min(t.intermediate_values) == 20, "the pruner heard the rounds, not the build"
+
+
+def test_the_parent_run_carries_the_sweeps_settings_and_summary(stores):
+    spec = {"name": "parent", **SO, "method": "grid", "seeds": [0, 2],
+            "parameters": {"adapter.rank": {"values": [4, 8]}, "query.budget": {"value": 100}}}
+    _, result, study, client = _run(spec, stores)
+    parent = client.get_run(result.parent_run_id).data
+    assert parent.params["space.adapter.rank"] == "{4, 8}" and parent.params["space.query.budget"] == "100"
+    assert parent.params["sweep.method"] == "grid" and parent.params["sweep.seeds"] == "0,2"
+    assert parent.metrics["sweep/trials_complete"] == 2 and parent.metrics["sweep/trials_fail"] == 0
+    assert parent.metrics["best/pref_acc/target"] == pytest.approx(study.best_value)
+    assert parent.metrics["best_trial/retention"] == pytest.approx(0.5 + 0.01 * 4)  # rank 4 wins (stub_trial)
+    assert parent.metrics["sweep/run_cap"] == 2

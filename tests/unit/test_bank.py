@@ -258,7 +258,7 @@ def test_cli_collect(tmp_path, capsys):
     out = tmp_path / "bank.npz"
     assert cli_collect("button-press", 120, "noisy", 0, str(out)) == 0
     bank = SegmentBank.load(out, env="button-press-v3")
-    assert len(bank) == 120 and bank.obs.shape == (120, 39) and set(bank.styles) == {"metaworld/hand_x"}
+    assert len(bank) == 120 and bank.obs.shape == (120, 39) and set(bank.styles) == {"metaworld/hand_x", "metaworld/slow_hand"}
     assert "button-press" in capsys.readouterr().out
 
 

@@ -195,7 +195,7 @@ def test_worker_info_and_zero_steps():
     w = EnvWorker("button-press-v3", 0, 2)
     info = w.info()
     assert info["env"] == "button-press" and info["obs_dim"] == 39 and info["episode_len"] == 500
-    assert info["styles"] == ["metaworld/hand_x"] and info["worker_index"] == 2
+    assert info["styles"] == ["metaworld/hand_x", "metaworld/slow_hand"] and info["worker_index"] == 2
     assert w.collect(0, "random", 0) == []
     traj = w.collect(30, "random", 0)[0]
     assert traj.success.dtype == bool and len(traj) == 30

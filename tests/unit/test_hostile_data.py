@@ -41,6 +41,28 @@ def test_cache_entry_carries_sums_and_a_hit_does_not_rebuild(flora_cache):
     assert cache.cached_file("banks", "k1", ".npz", _trip) == path
 
 
+def test_two_callers_missing_one_entry_build_it_once(flora_cache):
+    """The replicates of a sweep's first trial need one bank at the same moment: one builds, the other waits."""
+    import threading
+    import time
+
+    builds, got = [], []
+
+    def build(tmp):
+        builds.append(threading.get_ident())
+        time.sleep(0.3)  # long enough that the second caller arrives while the first builds
+        (tmp / "x.txt").write_text("x")
+
+    threads = [threading.Thread(target=lambda: got.append(cache.cached_dir("banks", "shared", build)))
+               for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(builds) == 1 and len(got) == 2 and got[0] == got[1] and (got[0] / "x.txt").read_text() == "x"
+    assert [p.name for p in (flora_cache / "banks").iterdir()] == ["shared"]
+
+
 @pytest.mark.parametrize("damage", ["truncate", "flip", "plant", "drop-sums", "garble-sums"])
 def test_damaged_cache_entry_is_named_and_not_rebuilt(flora_cache, damage):
     path = _entry(flora_cache)

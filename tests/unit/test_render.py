@@ -59,3 +59,22 @@ def test_an_online_runs_agent_and_bad_requests(tmp_path):
         p = _render(*args, "--out", "bad.mp4", cwd=tmp_path)
         assert p.returncode == 2 and key in p.stderr and "Traceback" not in p.stderr, (args, p.stderr)
         assert not (tmp_path / "bad.mp4").exists()
+
+
+def test_a_banks_segment_pair_side_by_side(tmp_path):
+    from flora.preferences.bank import collect_bank
+
+    bank = collect_bank("walker-walk", 1200, "random", 0, progress=False)
+    bank.save(tmp_path / "b.npz")
+    p = _render("--bank", "b.npz", "--segment", "0:5", "--segment", "1:30", "--steps", "6", "--width", "160",
+                "--height", "120", "--out", "pair.mp4", cwd=tmp_path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    frames, fps = _frames(tmp_path / "pair.mp4")
+    assert len(frames) == 6 and frames[0].shape == (120, 320, 3) and fps == 40
+    left, right = frames[0][:, :160].astype(int), frames[0][:, 160:].astype(int)
+    assert float(abs(left - right).mean()) > 0.5, "two different segments, not one twice"
+    for bad, key in ((["--segment", "0:995"], "--segment"), (["--segment", "7"], "--segment"),
+                     (["--segment", "0:1", "--segment", "0:2", "--segment", "0:3"], "--segment")):
+        p = _render("--bank", "b.npz", *bad, "--steps", "6", "--out", "x.mp4", cwd=tmp_path)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and key in p.stderr, p.stderr
+    assert not (tmp_path / "x.mp4").exists()

@@ -133,3 +133,22 @@ def test_styles_in_info_match_physics_after_the_step(envs):
             assert info["styles"]["walker/upright"] == pytest.approx(float(obs[0]), abs=1e-6)
         else:  # obs[0] = hand x (clipped to the hand space; well inside it here)
             assert info["styles"]["metaworld/hand_x"] == pytest.approx(min(float(obs[0]), 0.0), abs=1e-6)
+
+
+def test_metaworld_slow_hand_is_minus_the_hands_speed(envs):
+    env = envs("drawer-close")
+    env.reset()
+    model, data = env.mj()
+    mw = env.mw_env
+    for _ in range(5):  # drive the mocap weld sideways so the hand moves
+        data.mocap_pos[0] = data.mocap_pos[0] + np.array([0.02, 0.0, 0.0])
+        mw.do_simulation([-1, 1], mw.frame_skip)
+    mujoco.mj_forward(model, data)  # positions and velocities of one instant for both computations
+    hand = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "hand")
+    jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+    mujoco.mj_jacBody(model, data, jacp, jacr, hand)
+    speed = float(np.linalg.norm(jacp @ data.qvel))
+    value = style_values(["metaworld/slow_hand"], model, data)["metaworld/slow_hand"]
+    assert speed > 0.05 and value == pytest.approx(-speed, rel=1e-6)
+    _, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    assert info["styles"]["metaworld/slow_hand"] <= 0.0

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Mapping, Protocol, runtime_checkable
 
 import numpy as np
+import torch
 from torch import nn
 
 from flora.errors import DataError
@@ -71,3 +72,56 @@ def check_state(expected: Mapping[str, tuple[int, ...]], state: Mapping[str, np.
 def require_attached(ensemble: object, name: str) -> None:
     if ensemble is None:
         raise RuntimeError(f"{name} adapter is not attached; call attach(ensemble) first")
+
+
+class MergeableLinear(nn.Module):
+    """The merge/unmerge of an adapter wrapper around a frozen ``base_layer: nn.Linear`` whose delta is
+    ``delta_weight()`` (LoRA's scale · B A, a library's Σ w_k s_k B_k A_k).
+
+    ``merge`` adds the delta to the base weight in place, after taking a copy of ψ0's weight; ``unmerge`` restores
+    that copy, so it is a *bitwise* inverse: subtracting the delta back would leave rounding residue in ψ0 that
+    accumulates over many merges in a long run. Both work on whatever device the weight is on.
+    """
+
+    base_layer: nn.Linear
+    merged: bool
+    _psi0_weight: torch.Tensor | None
+
+    def delta_weight(self) -> torch.Tensor:
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def merge(self) -> None:
+        if self.merged:
+            return
+        w = self.base_layer.weight
+        self._psi0_weight = w.detach().clone()
+        w.add_(self.delta_weight())
+        self.merged = True
+
+    @torch.no_grad()
+    def unmerge(self) -> None:
+        if not self.merged:
+            return
+        assert self._psi0_weight is not None  # set by merge(), and self.merged is True
+        self.base_layer.weight.copy_(self._psi0_weight)
+        self._psi0_weight = None
+        self.merged = False
+
+
+def adapted_state(ensemble: "RewardEnsemble") -> dict[str, np.ndarray]:
+    """The adapted reward as plain ensemble weights (``members.{m}.{j}.weight|bias``), CPU numpy: each adapted
+    Linear's ψ0 weight plus its wrapper's ``delta_weight()``, computed as :meth:`MergeableLinear.merge` adds it (so
+    a model loaded from these weights scores exactly as the merged one); plain Linears as they are. Call it
+    unmerged."""
+    from flora.rewards.nets import unwrap_linear
+
+    out: dict[str, np.ndarray] = {}
+    with torch.no_grad():
+        for key, mod in ensemble.linear_slots().items():
+            lin = unwrap_linear(mod)
+            delta = getattr(mod, "delta_weight", None)
+            weight = lin.weight + delta() if callable(delta) else lin.weight
+            out[f"{key}.weight"] = weight.detach().cpu().numpy().copy()
+            out[f"{key}.bias"] = lin.bias.detach().cpu().numpy().copy()
+    return out

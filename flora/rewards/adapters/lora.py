@@ -30,13 +30,13 @@ import torch
 from torch import nn
 
 from flora.errors import ConfigError
-from flora.rewards.adapters.base import check_state, require_attached
+from flora.rewards.adapters.base import MergeableLinear, check_state, require_attached
 
 if TYPE_CHECKING:
     from flora.rewards.nets import RewardEnsemble
 
 
-class LoRALinear(nn.Module):
+class LoRALinear(MergeableLinear):
     """``y = base(x) + scale · (x Aᵀ) Bᵀ`` around a frozen ``nn.Linear`` (in → out).
 
     Args:
@@ -94,25 +94,6 @@ class LoRALinear(nn.Module):
     def as_linear(self) -> nn.Linear | None:
         """A plain Linear computing the same function, when one exists without extra work (used by predict)."""
         return self.base_layer if (self.merged or self.multiplier == 0.0) else None
-
-    # Both work in place on whatever device the weight is on; the ψ0 copy lives there too.
-    @torch.no_grad()
-    def merge(self) -> None:
-        if self.merged:
-            return
-        w = self.base_layer.weight
-        self._psi0_weight = w.detach().clone()
-        w.add_(self.delta_weight())
-        self.merged = True
-
-    @torch.no_grad()
-    def unmerge(self) -> None:
-        if not self.merged:
-            return
-        assert self._psi0_weight is not None  # set by merge(), and self.merged is True
-        self.base_layer.weight.copy_(self._psi0_weight)
-        self._psi0_weight = None
-        self.merged = False
 
     def extra_repr(self) -> str:
         return f"rank={self.rank}, alpha={self.alpha}, multiplier={self.multiplier}, merged={self.merged}"

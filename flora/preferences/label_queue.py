@@ -1,0 +1,304 @@
+"""The durable label queue between a trial's human oracle and the labelling page (`flora label serve`).
+
+Three tables per queue, keyed by study (one trial's name in the queue):
+
+* ``studies``: the study's budget, task and style (what the page shows);
+* ``pairs``: every pair the trial asked, under a stable id (:func:`pair_id` of study, round and index), with what a
+  renderer needs to find both segments again (the bank file and content hash, episode ids, start steps, length);
+* ``answers``: at most one answer per pair (left | right | equal | skip), who gave it and how long it took; a pair
+  the trial stopped waiting for gets a ``skip`` answer marked ``timed_out``, written by the trial itself.
+
+Why it is safe to restart either side:
+
+* a pair is inserted once (``ON CONFLICT DO NOTHING`` on its id) and answered once (the answer's primary key is the
+  pair's id): a restarted trial re-asks the same ids and gets the stored answers back instead of a new question;
+* every write is one transaction (sqlite's ``BEGIN IMMEDIATE`` takes the write lock first, so two writers never
+  interleave a read-check-write; https://www.sqlite.org/lang_transaction.html), so a crash leaves a round either
+  queued completely or not at all, and an answer either stored or not;
+* the budget is checked inside the transaction that queues a round: distinct pairs of a study never exceed it.
+
+Backends: a sqlite file (stdlib ``sqlite3``, WAL journal so the page reads while the trial writes;
+https://www.sqlite.org/wal.html), or a ``postgresql://`` URL (SQLAlchemy's ``postgresql+psycopg2://`` spelling is
+accepted too) through psycopg2, for sweeps whose Optuna storage is Postgres. The SQL is the common subset of both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sqlite3
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+from flora.errors import BudgetExceeded, DataError
+
+LABELS = ("left", "right", "equal", "skip")
+# y = P(second preferred) (flora/types.py): left = the first segment, right = the second.
+LABEL_VALUE = {"left": 0.0, "right": 1.0, "equal": 0.5}
+DEFAULT_QUEUE = ".flora/labels.sqlite"
+
+_SCHEMA = (
+    """CREATE TABLE IF NOT EXISTS studies (
+        study TEXT PRIMARY KEY, budget INTEGER NOT NULL, env TEXT NOT NULL, style TEXT NOT NULL,
+        created REAL NOT NULL)""",
+    """CREATE TABLE IF NOT EXISTS pairs (
+        pair_id TEXT PRIMARY KEY, study TEXT NOT NULL REFERENCES studies(study), round INTEGER NOT NULL,
+        idx INTEGER NOT NULL, segment TEXT NOT NULL, asked_at REAL NOT NULL, served_at REAL,
+        UNIQUE (study, round, idx))""",
+    """CREATE TABLE IF NOT EXISTS answers (
+        pair_id TEXT PRIMARY KEY REFERENCES pairs(pair_id),
+        label TEXT NOT NULL CHECK (label IN ('left', 'right', 'equal', 'skip')),
+        annotator TEXT NOT NULL, latency_s REAL, answered_at REAL NOT NULL, timed_out INTEGER NOT NULL DEFAULT 0)""",
+)
+
+
+def pair_id(study: str, round_index: int, index: int) -> str:
+    """Stable id of pair ``index`` of round ``round_index`` of ``study``: a restarted trial asks the same ids."""
+    return hashlib.sha256(f"{study}\x00{round_index}\x00{index}".encode()).hexdigest()[:24]
+
+
+@dataclass(frozen=True)
+class Answer:
+    pair_id: str
+    label: str  # one of LABELS
+    annotator: str
+    latency_s: float | None
+    timed_out: bool
+
+
+@dataclass(frozen=True)
+class QueuedPair:
+    pair_id: str
+    study: str
+    round: int
+    index: int
+    segment: dict[str, Any]  # what a renderer needs: bank path and hash, env, style, length, first/second
+
+
+def resolve_url(url: str) -> str:
+    """'' -> the default sqlite file; a path stays a path; sqlite:/// URLs become their path."""
+    if not url:
+        return str(Path(DEFAULT_QUEUE).resolve())
+    if url.startswith("sqlite:///"):
+        return url[len("sqlite:///"):]
+    return url
+
+
+class LabelQueue:
+    """One label queue (a sqlite file or a Postgres database), safe to share between threads and processes."""
+
+    def __init__(self, url: str = ""):
+        self.url = resolve_url(url)
+        self._pg = self.url.startswith(("postgresql://", "postgresql+psycopg2://", "postgres://"))
+        self._local = threading.local()
+        self._lock = threading.Lock()
+        if not self._pg:
+            if "://" in self.url:
+                raise DataError(f"label queue {url!r}: a sqlite file or a postgresql:// URL is expected")
+            Path(self.url).parent.mkdir(parents=True, exist_ok=True)
+        with self._tx() as cur:
+            for stmt in _SCHEMA:
+                cur.execute(stmt)
+
+    # ---------------------------------------------------------------------------------------- connections
+    def _connect(self) -> Any:
+        if self._pg:
+            import psycopg2  # the sweeps extra: only a Postgres queue needs it
+
+            return psycopg2.connect(self.url.replace("postgresql+psycopg2://", "postgresql://", 1))
+        # isolation_level=None: we issue BEGIN ourselves (BEGIN IMMEDIATE); timeout: wait for a writer's lock
+        con = sqlite3.connect(self.url, timeout=30.0, isolation_level=None, check_same_thread=False)
+        con.execute("PRAGMA journal_mode=WAL")
+        con.execute("PRAGMA foreign_keys=ON")
+        return con
+
+    def _con(self) -> Any:
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = self._local.con = self._connect()
+        return con
+
+    def _sql(self, stmt: str) -> str:
+        return stmt.replace("?", "%s") if self._pg else stmt
+
+    @contextmanager
+    def _tx(self) -> Iterator["_Cursor"]:
+        """One transaction: committed when the block ends, rolled back when it raises."""
+        con = self._con()
+        cur = con.cursor()
+        if not self._pg:
+            cur.execute("BEGIN IMMEDIATE")
+        try:
+            yield _Cursor(cur, self._sql)
+        except BaseException:
+            con.rollback()
+            raise
+        else:
+            con.commit()
+        finally:
+            cur.close()
+
+    def close(self) -> None:
+        con = getattr(self._local, "con", None)
+        if con is not None:
+            con.close()
+            self._local.con = None
+
+    # ---------------------------------------------------------------------------------------- the trial's side
+    def open_study(self, study: str, budget: int, env: str = "", style: str = "") -> None:
+        """Register ``study`` with its budget; reopening it (a restarted trial) must name the same budget."""
+        with self._tx() as cur:
+            cur.execute("SELECT budget FROM studies WHERE study = ?", (study,))
+            row = cur.fetchone()
+            if row is None:
+                cur.execute("INSERT INTO studies (study, budget, env, style, created) VALUES (?, ?, ?, ?, ?)",
+                            (study, int(budget), env, style, time.time()))
+            elif int(row[0]) != int(budget):
+                raise DataError(f"label queue {self.url}: study {study!r} was opened with budget {row[0]}, not "
+                                f"{budget}; name another oracle.study for another budget")
+
+    def enqueue(self, study: str, round_index: int, segments: Sequence[dict[str, Any]]) -> list[str]:
+        """Queue one round's pairs (ids :func:`pair_id`); ids already queued are left as they are, but must describe
+        the same segments (a restarted trial that asks other pairs under the same ids is an error, not a reuse).
+
+        Raises:
+          BudgetExceeded: the study's distinct pairs would exceed its budget; nothing is written.
+          DataError: an id is queued with other segments, or the study was never opened.
+        """
+        ids = [pair_id(study, round_index, i) for i in range(len(segments))]
+        blobs = [json.dumps(s, sort_keys=True) for s in segments]
+        with self._tx() as cur:
+            cur.execute("SELECT budget FROM studies WHERE study = ?", (study,))
+            row = cur.fetchone()
+            if row is None:
+                raise DataError(f"label queue {self.url}: no study {study!r} (open_study first)")
+            budget = int(row[0])
+            known = dict(cur.select_in("SELECT pair_id, segment FROM pairs WHERE pair_id IN ({})", ids))
+            for pid, blob in zip(ids, blobs):
+                if pid in known and known[pid] != blob:
+                    raise DataError(f"label queue {self.url}: pair {pid} of study {study!r} (round {round_index}) "
+                                    f"was queued with other segments; the restarted trial is not the one that "
+                                    f"asked it (name another oracle.study to start afresh)")
+            new = [(pid, i, blob) for i, (pid, blob) in enumerate(zip(ids, blobs)) if pid not in known]
+            cur.execute("SELECT COUNT(*) FROM pairs WHERE study = ?", (study,))
+            asked = int(cur.fetchone()[0])
+            if asked + len(new) > budget:
+                raise BudgetExceeded(f"study {study!r}: {len(new)} new pairs would exceed its budget of {budget} "
+                                     f"({asked} asked)")
+            now = time.time()
+            for pid, i, blob in new:
+                cur.execute("INSERT INTO pairs (pair_id, study, round, idx, segment, asked_at) VALUES "
+                            "(?, ?, ?, ?, ?, ?) ON CONFLICT DO NOTHING", (pid, study, round_index, i, blob, now))
+        return ids
+
+    def answers(self, ids: Sequence[str]) -> dict[str, Answer]:
+        """The stored answers among ``ids``."""
+        with self._tx() as cur:
+            rows = cur.select_in("SELECT pair_id, label, annotator, latency_s, timed_out FROM answers "
+                                 "WHERE pair_id IN ({})", list(ids))
+        return {r[0]: Answer(r[0], r[1], r[2], r[3], bool(r[4])) for r in rows}
+
+    def expire(self, ids: Sequence[str]) -> dict[str, Answer]:
+        """Give up on the unanswered pairs among ``ids``: store a timed-out skip for each (an answer that arrived
+        first wins), then return every answer of ``ids``, all in one transaction. So a restarted trial sees the same
+        skip the first run saw, and a late click on the page cannot change a round the trial has already used."""
+        now = time.time()
+        with self._tx() as cur:
+            for pid in ids:
+                cur.execute("INSERT INTO answers (pair_id, label, annotator, latency_s, answered_at, timed_out) "
+                            "VALUES (?, 'skip', '', NULL, ?, 1) ON CONFLICT DO NOTHING", (pid, now))
+            rows = cur.select_in("SELECT pair_id, label, annotator, latency_s, timed_out FROM answers "
+                                 "WHERE pair_id IN ({})", list(ids))
+        return {r[0]: Answer(r[0], r[1], r[2], r[3], bool(r[4])) for r in rows}
+
+    # ---------------------------------------------------------------------------------------- the page's side
+    def studies(self) -> list[str]:
+        """Every study, most recently created first."""
+        with self._tx() as cur:
+            cur.execute("SELECT study FROM studies ORDER BY created DESC")
+            return [r[0] for r in cur.fetchall()]
+
+    def study_info(self, study: str) -> dict[str, Any]:
+        """Budget, asked, answered (timed-out skips included) and waiting pair counts of ``study``, its task and
+        style."""
+        with self._tx() as cur:
+            cur.execute("SELECT budget, env, style FROM studies WHERE study = ?", (study,))
+            row = cur.fetchone()
+            if row is None:
+                raise DataError(f"label queue {self.url}: no study {study!r}")
+            cur.execute("SELECT COUNT(*), COUNT(a.pair_id) FROM pairs p LEFT JOIN answers a ON a.pair_id = p.pair_id "
+                        "WHERE p.study = ?", (study,))
+            asked, answered = (int(x) for x in cur.fetchone())
+        return {"study": study, "budget": int(row[0]), "env": row[1], "style": row[2], "asked": asked,
+                "answered": answered, "waiting": asked - answered, "remaining": int(row[0]) - asked}
+
+    def next_pair(self, study: str) -> QueuedPair | None:
+        """The oldest unanswered pair of ``study`` (round, then index order), marked as served now (latency is
+        measured from there), or None when nothing waits."""
+        with self._tx() as cur:
+            cur.execute("SELECT p.pair_id, p.round, p.idx, p.segment FROM pairs p LEFT JOIN answers a "
+                        "ON a.pair_id = p.pair_id WHERE p.study = ? AND a.pair_id IS NULL "
+                        "ORDER BY p.round, p.idx LIMIT 1", (study,))
+            row = cur.fetchone()
+            if row is None:
+                return None
+            cur.execute("UPDATE pairs SET served_at = ? WHERE pair_id = ?", (time.time(), row[0]))
+        return QueuedPair(row[0], study, int(row[1]), int(row[2]), json.loads(row[3]))
+
+    def pair(self, pid: str) -> QueuedPair | None:
+        with self._tx() as cur:
+            cur.execute("SELECT pair_id, study, round, idx, segment FROM pairs WHERE pair_id = ?", (pid,))
+            row = cur.fetchone()
+        return None if row is None else QueuedPair(row[0], row[1], int(row[2]), int(row[3]), json.loads(row[4]))
+
+    def answer(self, pid: str, label: str, annotator: str) -> bool:
+        """Store the answer of pair ``pid``; False (and nothing written) when it is already answered (by someone
+        else, or timed out). Latency: seconds since the pair was last served to a page.
+
+        Raises:
+          DataError: unknown pair or label.
+        """
+        if label not in LABELS:
+            raise DataError(f"label must be one of {LABELS}, got {label!r}")
+        now = time.time()
+        with self._tx() as cur:
+            cur.execute("SELECT served_at FROM pairs WHERE pair_id = ?", (pid,))
+            row = cur.fetchone()
+            if row is None:
+                raise DataError(f"no queued pair {pid!r}")
+            latency = None if row[0] is None else max(0.0, now - float(row[0]))
+            cur.execute("SELECT 1 FROM answers WHERE pair_id = ?", (pid,))
+            if cur.fetchone() is not None:
+                return False
+            cur.execute("INSERT INTO answers (pair_id, label, annotator, latency_s, answered_at, timed_out) "
+                        "VALUES (?, ?, ?, ?, ?, 0)", (pid, label, annotator, latency, now))
+        return True
+
+
+class _Cursor:
+    """A DB-API cursor that writes qmark SQL in the backend's paramstyle (sqlite: ?, psycopg2: %s)."""
+
+    def __init__(self, cur: Any, sql: Any):
+        self._cur, self._sql = cur, sql
+
+    def execute(self, stmt: str, params: Sequence[Any] = ()) -> None:
+        self._cur.execute(self._sql(stmt), tuple(params))
+
+    def fetchone(self) -> Any:
+        return self._cur.fetchone()
+
+    def fetchall(self) -> list[Any]:
+        return list(self._cur.fetchall())
+
+    def select_in(self, stmt: str, values: list[str], chunk: int = 500) -> list[Any]:
+        """``stmt`` with its ``IN ({})`` filled with ``values``, in chunks (sqlite caps bound parameters)."""
+        out: list[Any] = []
+        for i in range(0, len(values), chunk):
+            part = values[i:i + chunk]
+            self.execute(stmt.format(", ".join("?" * len(part))), part)
+            out.extend(self.fetchall())
+        return out
