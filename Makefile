@@ -51,7 +51,7 @@ demo: install
 test: install
 	$(BIN)/lint-imports
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -rs tests
+	$(BIN)/python -m pytest -q -rs --durations=25 tests
 
 # The fast tier: the core's unit tests without the end-to-end MuJoCo trials (`make test` runs those too).
 test-unit: install

@@ -20,6 +20,19 @@ def add_tracking_args(parser: Any, kind: str) -> None:
                         help=f"the MLflow experiment of that run (default flora/<env>/{kind})")
 
 
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` was caused by an interrupt: a signal handler's KeyboardInterrupt raised while a C extension
+    initialises comes out as ``ImportError: initialization failed`` with the interrupt as its context."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
@@ -105,6 +118,9 @@ class TrackedRun:
                 self._abort("KILLED", "interrupted")
                 raise
             except BaseException as exc:
+                if _interrupted(exc):  # Ctrl-C or SIGTERM inside an extension's import: an ImportError around it
+                    self._abort("KILLED", "interrupted")
+                    raise KeyboardInterrupt("interrupted") from exc
                 self._abort("FAILED", f"{type(exc).__name__}: {exc}")
                 raise
             finally:

@@ -10,7 +10,7 @@ from pydantic.dataclasses import dataclass
 from flora.validation import SECTION, Float, Int
 
 Preset = Literal["cpu", "paper", "authors"]
-TrainReward = Literal["learned", "original", "target"]
+TrainReward = Literal["learned", "fixed", "original", "target"]
 PRESETS = get_args(Preset)
 TRAIN_REWARDS = get_args(TrainReward)
 
@@ -66,8 +66,10 @@ class OnlineConfig:
 
     steps: Int = Field(default=100_000, ge=1, description="N, env steps of the run")
     reward: TrainReward = Field(default="learned", description=(
-        "what SAC trains on: learned = the adapted reward model (Algorithm 1); original = the task's own reward "
-        "(the SAC check); target = original + style_weight * style (the oracle's reward, an upper bound)"))
+        "what SAC trains on: learned = the adapted reward model (Algorithm 1); fixed = the learned reward psi0.path "
+        "as it is, never asked for feedback (e.g. a composition of style adapters saved by flora adapt "
+        "--save-reward); original = the task's own reward (the SAC check); target = original + style_weight * "
+        "style (the oracle's reward, an upper bound)"))
     seed_steps: Int = Field(default=1000, ge=1, description=(
         "uniform random actions first, no updates (the reference: 1000)"))
     unsup_steps: Int = Field(default=9000, ge=0, description=(

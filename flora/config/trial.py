@@ -98,7 +98,10 @@ class TrialConfig:
         _check(q.segment <= spec.episode_len, "query.segment",
                f"must be <= the episode length of {self.env.name} ({spec.episode_len}), got {q.segment}")
         o = self.online
-        if o.reward == "learned":
+        if o.reward == "fixed":
+            _check(bool(self.psi0.path) and self.psi0.path != "scratch", "online.reward",
+                   "fixed trains SAC on the reward psi0.path names; set psi0.path (a flora checkpoint, runs:/...)")
+        if o.reward in ("learned", "fixed"):
             _check(o.start < o.steps, "online.steps",
                    f"must exceed seed_steps + unsup_steps ({o.start}), got {o.steps}")
         else:
@@ -169,6 +172,9 @@ class TrialConfig:
         for section in ("surf", "cotrain"):
             if self.scheme_kind != section:
                 out |= {f"scheme.{section}.{f.name}" for f in dataclasses.fields(getattr(self.scheme, section))}
+        if self.mode == "online" and self.online.reward == "fixed":  # no feedback: no queries, no oracle
+            out |= {f"query.{f.name}" for f in dataclasses.fields(self.query) if f.name != "segment"}
+            out |= {f"oracle.{f.name}" for f in dataclasses.fields(self.oracle)}
         if not self.compose.style_list:  # one style, as before composition existed: the same keys as then
             out |= {f"compose.{f.name}" for f in dataclasses.fields(self.compose)}
         elif self.compose.train == "summed":

@@ -17,8 +17,9 @@ Algorithm 1 (FLoRA, Marta, Holk et al. 2025, on PEBBLE's schedule, Lee et al. 20
      method's (adapter, scheme)), then relabel the whole buffer;
   5. continue to ``steps``. ψ0 = ``psi0.path`` (frozen under a LoRA adapter), or a fresh ensemble
      (PEBBLE from scratch, full adapter).
-``original`` / ``target`` rewards skip 2-4 and train SAC on the true reward (the SAC check / the
-upper bound of adaptation).
+``fixed`` runs 1-3 with a round of no queries and never changes the reward: SAC on ψ0 = ``psi0.path`` as it is
+(a composition of style adapters, flora.compose). ``original`` / ``target`` rewards skip 2-4 and train SAC on
+the true reward (the SAC check / the upper bound of adaptation).
 
 Evaluation every ``eval_every`` steps runs the deterministic policy in the env workers (never the
 training env, whose RNG stream it would shift) and logs
@@ -91,9 +92,13 @@ class OnlineTrial:
             raise DataError("--resume needs the run directory of the interrupted run (--out)")
         self.spec = registry.spec(cfg.env.name)
         self.style = cfg.style_name
-        self.learned = cfg.online.reward == "learned"
-        self.schedule = feedback_schedule(cfg, self.spec.suite) if self.learned else []
+        self.learned = cfg.online.reward in ("learned", "fixed")  # SAC on a learned reward model
+        self.schedule = feedback_schedule(cfg, self.spec.suite) if cfg.online.reward == "learned" else []
         self.sizes = round_sizes(cfg.query.budget, cfg.query.rounds)[:len(self.schedule)]
+        if cfg.online.reward == "fixed":
+            # One round of no queries at PEBBLE's first fit: the buffer is labelled by ψ0 = psi0.path and the critic
+            # reset there, as after a first reward fit, and the reward never changes again.
+            self.schedule, self.sizes = [cfg.online.start], [0]
 
     # ------------------------------------------------------------------ setup
     def _build(self) -> None:
@@ -362,9 +367,9 @@ class OnlineTrial:
         result: dict[str, Any] = {
             "mode": "online",
             "config": to_dict(c),
-            "method": c.method_name if self.learned else f"sac/{c.online.reward}",
-            "adapter": c.adapter_kind if self.learned else "",
-            "scheme": c.scheme_kind if self.learned else "",
+            "method": c.method_name if c.online.reward == "learned" else f"sac/{c.online.reward}",
+            "adapter": c.adapter_kind if c.online.reward == "learned" else "",
+            "scheme": c.scheme_kind if c.online.reward == "learned" else "",
             "style": self.style,
             "metrics": final,
             "curve": self.curve,

@@ -679,7 +679,9 @@ def test_compose_postgres_roles_work_with_passwordless_urls(private_postgres):
 def test_dockerfile_is_one_flora_image():
     text = DOCKERFILE.read_text()
     assert "FROM python:3.11" in text
-    assert re.search(r"pip install \"\.\[all\]\"", text), "the image installs flora and every extra from pyproject.toml"
+    assert re.search(r"pip install -c requirements\.lock \"\.\[all\]\"", text), \
+        "the image installs flora and every extra from pyproject.toml, each at the lock's version"
+    assert "COPY pyproject.toml requirements.lock" in text or "requirements.lock" in text.split("pip install -c")[0]
     # pyproject.toml pins what the services need (the ray and sweeps extras), and the build checks that the image
     # has it.
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -291,3 +290,23 @@ def test_skip_and_equal_thresholds_stay_margin_times_eps_every_round(probe):
         assert r["margin"] == pytest.approx(r["expected_margin"], rel=1e-6) and r["margin"] > 0
         assert r["thres"] == pytest.approx((r["margin"] * PROBE_EPS["eps_skip"], r["margin"] * PROBE_EPS["eps_equal"]),
                                            rel=1e-9)
+
+
+def test_fixed_reward_trains_sac_on_psi0_as_given_and_asks_nothing():
+    """online.reward fixed: SAC on the learned reward psi0.path names (e.g. a composition of style adapters),
+    labelled once at PEBBLE's first fit and never changed."""
+    from flora.rewards.checkpoint import load_psi0
+    from flora.trial import REWARD_STATE
+
+    r = run_online_trial(tiny(**{"online.reward": "fixed", "online.steps": 1000}))
+    assert r["labels_used"] == 0 and r["method"] == "sac/fixed"
+    assert [h["step"] for h in r["rounds"]] == [500.0]  # one round of no queries at online.start
+    assert "eval/learned_return" in r["metrics"]
+    psi0 = load_psi0(TINY["psi0"]["path"]).psi0_state_dict()
+    assert r[REWARD_STATE].keys() == psi0.keys()
+    for k, w in psi0.items():
+        assert (r[REWARD_STATE][k] == w.numpy()).all(), k  # the reward SAC trained on is ψ0, bitwise
+    cfg = tiny(**{"online.reward": "fixed"})
+    assert {"query.budget", "oracle.eps_mistake"} <= cfg.unread_fields()
+    with pytest.raises(ConfigError, match="online.reward"):
+        tiny(**{"online.reward": "fixed", "psi0.path": ""})
