@@ -8,7 +8,8 @@
 #
 # Every trial reports, besides the standard metrics on the summed target (pref_acc/target, retention,
 # style_gain), by_style/<style>/pref_acc_target and by_style/<style>/style_gain for each style alone.
-# About 6 minutes on 2 cores from an empty cache (bank, 6 adapter trainings, 3 baselines, 18 evaluations).
+# About 8 minutes on 2 cores from an empty cache (bank, 6 adapter trainings, 3 baselines, 18 evaluations;
+# 7 min 49 s measured on a 2-core AMD EPYC, one run).
 # ψ0 itself (weights 0, 0) is not a grid point: every trial carries ψ0's metrics as its psi0 row.
 name: multi_style
 description: walker height + upright adapters composed by weight vs one adapter on the summed style, 3 seeds
