@@ -98,7 +98,7 @@ def draw_compose(trials, out: Path) -> list[Figure] | str:
     """Per style (and retention): the composition at each weight vector vs the summed-style baseline."""
     rows_t = composition_trials(trials)
     if not rows_t:
-        return "not a composition sweep (no trial sets compose.styles)"
+        return []  # not a composition sweep: no figure, and nothing to say about it
     styles = _styles(rows_t)
     points = [t for t in rows_t if _label(t) != SUMMED]
     base = next((t for t in rows_t if _label(t) == SUMMED), None)
