@@ -109,6 +109,25 @@ class MergeableLinear(nn.Module):
         self.merged = False
 
 
+class WrappedLayers:
+    """An adapter's merge state over its wrappers ``_layers`` (``members.{m}.{j}`` -> :class:`MergeableLinear`):
+    merged when any is, and merge/unmerge applied to each (LoRAAdapter, AdapterLibrary)."""
+
+    _layers: Mapping[str, MergeableLinear]
+
+    @property
+    def merged(self) -> bool:
+        return any(layer.merged for layer in self._layers.values())
+
+    def merge(self) -> None:
+        for layer in self._layers.values():
+            layer.merge()
+
+    def unmerge(self) -> None:
+        for layer in self._layers.values():
+            layer.unmerge()
+
+
 def adapted_state(ensemble: "RewardEnsemble") -> dict[str, np.ndarray]:
     """The adapted reward as plain ensemble weights (``members.{m}.{j}.weight|bias``), CPU numpy: each adapted
     Linear's ψ0 weight plus its wrapper's ``delta_weight()``, computed as :meth:`MergeableLinear.merge` adds it (so

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flora.rewards.adapters.base import MergeableLinear, adapted_state, check_state, require_attached
+from flora.rewards.adapters.base import MergeableLinear, WrappedLayers, adapted_state, check_state, require_attached
 from flora.rewards.adapters.lora import resolve_targets
 
 if TYPE_CHECKING:
@@ -94,7 +94,7 @@ class ComposedLoRALinear(MergeableLinear):
         return f"adapters={list(self.lora_A.keys())}, weights={self.weights}, merged={self.merged}"
 
 
-class AdapterLibrary:
+class AdapterLibrary(WrappedLayers):
     """Named LoRA adapters on every member's target Linears; one of them (``active``) trains.
 
     Args:
@@ -198,17 +198,6 @@ class AdapterLibrary:
         assert self._ensemble is not None  # trainable_parameters() raised otherwise
         return total // len(self._ensemble.members) if per_member else total
 
-    @property
-    def merged(self) -> bool:
-        return any(layer.merged for layer in self._layers.values())
-
-    def merge(self) -> None:
-        for layer in self._layers.values():
-            layer.merge()
-
-    def unmerge(self) -> None:
-        for layer in self._layers.values():
-            layer.unmerge()
 
     def adapter_state(self, name: str | None = None) -> dict[str, np.ndarray]:
         """Adapter ``name`` (default: the active one) under LoRAAdapter's keys, float32 CPU copies."""

@@ -30,7 +30,7 @@ import torch
 from torch import nn
 
 from flora.errors import ConfigError
-from flora.rewards.adapters.base import MergeableLinear, check_state, require_attached
+from flora.rewards.adapters.base import MergeableLinear, WrappedLayers, check_state, require_attached
 
 if TYPE_CHECKING:
     from flora.rewards.nets import RewardEnsemble
@@ -121,7 +121,7 @@ def resolve_targets(targets: str, num_linear: int) -> list[int]:
     return chosen
 
 
-class LoRAAdapter:
+class LoRAAdapter(WrappedLayers):
     """FLoRA's adapter: LoRA wrappers on the target Linears of every member; everything else frozen.
 
     Args:
@@ -169,17 +169,6 @@ class LoRAAdapter:
         assert self._ensemble is not None  # for mypy: trainable_parameters() raised otherwise
         return total // len(self._ensemble.members) if per_member else total
 
-    @property
-    def merged(self) -> bool:
-        return any(layer.merged for layer in self._layers.values())
-
-    def merge(self) -> None:
-        for layer in self._layers.values():
-            layer.merge()
-
-    def unmerge(self) -> None:
-        for layer in self._layers.values():
-            layer.unmerge()
 
     def adapter_state(self) -> dict[str, np.ndarray]:
         require_attached(self._ensemble, self.name)
