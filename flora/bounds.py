@@ -69,6 +69,8 @@ INT_LIMITS: dict[str, tuple[int, str]] = {
     "query.segment": (1000, "steps per segment; no episode is longer than 1000 steps"),
     "query.large_batch": (1000, "candidates per asked pair; the paper uses 10, and 1000x a round's pairs are "
                                 "held in memory at once"),
+    "oracle.gold": (100, "gold pairs per round, each one more clip pair a person watches; 20 candidate pairs "
+                         "per gold pair of all rounds are held in memory at once"),
     "psi0.queries": (200_000, "10x the paper's largest ψ0 set (20,000 Meta-World labels), stored as D_orig"),
     "psi0.online_steps": _ENV_STEPS,
     "eval.pairs": (1_000_000, "held-out pairs scored at every evaluation; 1000 give an accuracy to 1.6 points"),
@@ -192,6 +194,9 @@ def memory_parts(cfg: Any) -> list[tuple[str, int, str]]:
          "reward ensemble weights, gradients, Adam state and one batch's activations"),
         ("bank.steps", cfg.bank.steps * step_bytes, "the segment bank"),
     ]
+    if cfg.oracle.kind == "human" and cfg.oracle.gold:
+        parts.append(("oracle.gold", 20 * cfg.oracle.gold * q.rounds * 2 * seg * width * 4,
+                      "gold candidates (20 pairs per gold pair of every round)"))
     if cfg.scheme_kind == "surf":
         parts.append(("scheme.surf.unlabelled_ratio",
                       cfg.scheme.surf.unlabelled_ratio * per_round * 2 * (seg + 2 * cfg.scheme.surf.crop) * width * 4,

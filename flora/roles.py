@@ -108,6 +108,11 @@ class Oracle(PreferenceOracle, Protocol):
 
     def set_thresholds(self, mean_original_episode_return: float, segment_len: int, episode_len: int) -> None: ...
 
+    def summary(self) -> dict[str, float]:
+        """What the oracle measured of itself over the trial, as flat metrics: a human oracle's annotator
+        agreement and latency (``human/...``, flora.preferences.agreement); nothing for the scripted teacher."""
+        ...
+
 
 class RoleFactory(Protocol):
     """Builds the roles of one trial. Implementations: :class:`InlineRoles` here, ``RayRoles`` in orchestration."""
@@ -171,7 +176,8 @@ class LearnerSpec:
 class OracleSpec:
     """An oracle: ``oracle.kind`` scripted (its noise model, seed and how much the style counts) or human (the
     label queue ``oracle.queue``). A human oracle's pairs are stored under ``study`` with what a renderer needs to
-    find their segments again: the bank file, its content hash, the task and the style ('' where unknown)."""
+    find their segments again: the bank file, its content hash, the task and the style ('' where unknown), and the
+    gold pairs it mixes into its rounds (``oracle.gold`` per round; None without)."""
 
     oracle: OracleConfig
     budget: int
@@ -182,6 +188,11 @@ class OracleSpec:
     bank_hash: str = ""
     env: str = ""
     style: str = ""
+    gold: PairBatch | None = None
+    # A human oracle that continues its study (a resumed online trial): its first round's index and the study's
+    # whole budget in the queue (0: ``budget``). Where a study goes on, not which one it is: not in its name.
+    first_round: int = 0
+    study_budget: int = 0
 
     def study_name(self) -> str:
         """``study``, else ``oracle.study``, else a hash of the whole spec: what a restarted trial finds again."""
@@ -191,7 +202,8 @@ class OracleSpec:
         import hashlib
         import json
 
-        blob = json.dumps(dataclasses.asdict(self), sort_keys=True, default=str).encode()
+        spec = {k: v for k, v in dataclasses.asdict(self).items() if k not in ("first_round", "study_budget")}
+        blob = json.dumps(spec, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
 
@@ -216,7 +228,9 @@ def build_oracle(spec: OracleSpec) -> Oracle:
         from flora.preferences.label_queue import LabelQueue
 
         info = {"bank_path": spec.bank_path, "bank_hash": spec.bank_hash, "env": spec.env, "style": spec.style}
-        return HumanOracle(spec.oracle, spec.budget, LabelQueue(spec.oracle.queue), spec.study_name(), info)
+        return HumanOracle(spec.oracle, spec.budget, LabelQueue(spec.oracle.queue), spec.study_name(), info,
+                           gold=spec.gold, seed=spec.seed, style_weight=spec.style_weight,
+                           first_round=spec.first_round, study_budget=spec.study_budget or None)
     from flora.preferences.oracle import ScriptedTeacher
     from flora.seeding import make_rng
 

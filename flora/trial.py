@@ -124,11 +124,13 @@ class TrialCoordinator:
 
         return cache.cached_file("d-orig", key, ".npz", build)
 
-    def oracle_spec(self, bank) -> OracleSpec:
+    def oracle_spec(self, bank, held=None) -> OracleSpec:
         """The trial's oracle. A human one also gets the bank's path and content hash (the labelling page renders
-        segments from them; episode ids survive the train split) and a study name that a restarted trial with this
-        config finds again: ``oracle.study``, else a hash of the config without the resources (how many CPUs ran it
-        does not change which pairs are asked)."""
+        segments from them; episode ids survive the train split), a study name that a restarted trial with this
+        config finds again (``oracle.study``, else a hash of the config without the resources: how many CPUs ran it
+        does not change which pairs are asked) and, with ``oracle.gold``, its gold pairs: of 20 candidate pairs per
+        gold pair drawn from the held-out split (never trained on, by any trial), those the target orders by the
+        widest margin."""
         c = self.cfg
         spec = OracleSpec(c.oracle, c.query.budget, Streams(c.seed, "trial").seed("teacher"),
                           style_weight=c.env.style_weight)
@@ -137,10 +139,18 @@ class TrialCoordinator:
         from flora.preferences.label_queue import resolve_url
 
         study = c.oracle.study or cache.key_of("study", {k: v for k, v in to_dict(c).items() if k != "resources"})
-        # the default queue is resolved here, in the driver's working directory, not where a Ray actor runs
+        # '' resolved in this process (inline: the driver); on Ray, the driver's resolution reaches the trial as
+        # $FLORA_LABEL_QUEUE (orchestration.ray_roles.driver_label_queue), which resolve_url reads first
         oracle = dataclasses.replace(c.oracle, queue=resolve_url(c.oracle.queue))
+        gold = None
+        if c.oracle.gold and held is not None:
+            from flora.preferences.agreement import widest_margin
+
+            n = c.oracle.gold * c.query.rounds
+            candidates = held.sample_pairs(20 * n, c.query.segment, Streams(c.seed, "trial").rng("gold"), self.style)
+            gold = widest_margin(candidates, n, c.env.style_weight)
         return dataclasses.replace(spec, oracle=oracle, study=study, bank_path=str(self.bank_path().resolve()),
-                                   bank_hash=bank.content_hash(), env=self.spec.name, style=self.style)
+                                   bank_hash=bank.content_hash(), env=self.spec.name, style=self.style, gold=gold)
 
     def mean_episode_return(self, bank) -> float:
         """Mean original return of a full episode of ``bank`` (what the teacher's thresholds scale with)."""
@@ -194,15 +204,16 @@ class TrialCoordinator:
         return cache.cached_json("psi0-eval", key, lambda: self.evaluate(learner, data), check_metrics)
 
     # ------------------------------------------------------------------ the trial
-    def make_roles(self, bank, train, psi0: Path, d_orig: Path) -> tuple[Any, Any]:
-        """The trial's reward learner (ψ0 under a fresh adapter) and its oracle, thresholds set."""
+    def make_roles(self, bank, train, psi0: Path, d_orig: Path, held=None) -> tuple[Any, Any]:
+        """The trial's reward learner (ψ0 under a fresh adapter) and its oracle, thresholds set (a human oracle's
+        gold pairs come from ``held``, the held-out split)."""
         c = self.cfg
         streams = Streams(c.seed, "trial")
         learner = self.roles.learner(LearnerSpec(
             str(psi0), self.in_dim, c.adapter_kind, c.scheme_kind, c.reward, c.adapter, c.scheme, c.query.segment,
             seed=streams.seed("learner"), threads=c.resources.learner_threads, d_orig_path=str(d_orig),
             device=c.resources.device))
-        oracle = self.roles.oracle(self.oracle_spec(bank))
+        oracle = self.roles.oracle(self.oracle_spec(bank, held))
         oracle.set_thresholds(self.mean_episode_return(train), c.query.segment, self.spec.episode_len)
         return learner, oracle
 
@@ -229,7 +240,7 @@ class TrialCoordinator:
         d_orig = self.d_orig_path(psi0, bank, train)
         t_setup = time.perf_counter() - t0
 
-        learner, oracle = self.make_roles(bank, train, psi0, d_orig)
+        learner, oracle = self.make_roles(bank, train, psi0, d_orig, held)
         data = self.eval_data(held)
         before = self.psi0_metrics(psi0, learner, data)
         psi0_canon = self.canon(learner, data)  # the adapter starts as an exact no-op: this is ψ0's
@@ -246,7 +257,7 @@ class TrialCoordinator:
         if c.eval.alphas:
             learner.set_scale(1.0)
         probe_adapted = learner.reward(probe["inputs"])
-        metrics = {**after, **relative_to_psi0(after, before)}
+        metrics = {**after, **relative_to_psi0(after, before), **oracle.summary()}
         result = {
             "config": to_dict(c),
             "method": c.method_name,

@@ -26,6 +26,8 @@ class SegmentBatch:
       original: (B, L) the task's own reward for step t.
       style: (B, L) the trial's style reward for step t (computed from physics state after the step).
       episode: (B,) int64 episode id in the bank; start: (B,) int64 start step within the episode.
+      physics: (B, L, nq) float64 MuJoCo qpos after step t, or None: what a person's clip of the segment is rendered
+        from where no bank holds it (an online human oracle's replay pairs, :mod:`flora.online.human`).
     """
 
     obs: np.ndarray
@@ -34,10 +36,11 @@ class SegmentBatch:
     style: np.ndarray
     episode: np.ndarray
     start: np.ndarray
+    physics: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         b, length = self.obs.shape[:2]
-        for name in ("act",):
+        for name in ("act",) + (("physics",) if self.physics is not None else ()):
             if getattr(self, name).shape[:2] != (b, length):
                 raise ValueError(f"SegmentBatch.{name} has shape {getattr(self, name).shape}, expected ({b}, {length}, ...)")
         for name in ("original", "style"):
@@ -54,12 +57,14 @@ class SegmentBatch:
     def take(self, index: np.ndarray) -> "SegmentBatch":
         """Rows ``index`` (any numpy index over B)."""
         return SegmentBatch(self.obs[index], self.act[index], self.original[index], self.style[index],
-                            self.episode[index], self.start[index])
+                            self.episode[index], self.start[index],
+                            None if self.physics is None else self.physics[index])
 
     def window(self, start: int, stop: int) -> "SegmentBatch":
         """Steps [start, stop) of every segment (SURF labels the central 50 of 60 steps, as alinlab/SURF)."""
         return SegmentBatch(self.obs[:, start:stop], self.act[:, start:stop], self.original[:, start:stop],
-                            self.style[:, start:stop], self.episode, self.start + start)
+                            self.style[:, start:stop], self.episode, self.start + start,
+                            None if self.physics is None else self.physics[:, start:stop])
 
     def inputs(self) -> np.ndarray:
         """(B, L, D_o + D_a) reward-model input, obs first then action (the reference layout)."""
@@ -67,8 +72,13 @@ class SegmentBatch:
 
     @staticmethod
     def concat(parts: "list[SegmentBatch]") -> "SegmentBatch":
-        return SegmentBatch(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                              ("obs", "act", "original", "style", "episode", "start")))
+        def cat(f: str) -> np.ndarray:
+            return np.concatenate([getattr(p, f) for p in parts])
+
+        # physics where every part has it, else none: a batch's segments are all shown or none is
+        physics = cat("physics") if parts and all(p.physics is not None for p in parts) else None
+        return SegmentBatch(cat("obs"), cat("act"), cat("original"), cat("style"), cat("episode"), cat("start"),
+                            physics)
 
 
 @dataclass(frozen=True)

@@ -51,11 +51,16 @@ def style_description(style: str) -> str:
     return text[len(prefix):].strip().replace("``", "") if text.startswith(prefix) else text.replace("``", "")
 
 
+PREFETCH = 3  # pairs rendered ahead of the one shown: a clip takes seconds to render, an answer about as long
+
+
 def create_app(queue: LabelQueue, token: str, study: str = "",
-               clip: Callable[[dict[str, Any], str], Path | None] | None = None) -> FastAPI:
+               clip: Callable[[dict[str, Any], str], Path | None] | None = None,
+               prefetch: Callable[[dict[str, Any]], None] | None = None) -> FastAPI:
     """The app over ``queue``. ``study`` '' = the most recently opened study (looked up per request, so a server
     started before its trial finds it). ``clip(segment, side)`` returns the MP4 of one side of a queued pair, or
-    None where it cannot be rendered (a bank without physics states)."""
+    None where it cannot be rendered (a bank without physics states); ``prefetch(segment)`` starts rendering a
+    pair's clips without waiting for them (called for the pairs queued behind the one shown)."""
     app = FastAPI(title="flora labelling", docs_url=None, redoc_url=None, openapi_url=None)
 
     def current_study() -> str | None:
@@ -97,7 +102,9 @@ def create_app(queue: LabelQueue, token: str, study: str = "",
         return Response(SCRIPT, media_type="text/javascript")
 
     @app.get("/api/state")
-    def state() -> JSONResponse:
+    def state(annotator: str = "") -> JSONResponse:
+        """The study's counts and the pair to show ``annotator`` next (gold pairs are shown to every annotator once,
+        so who asks matters; the page sends its name)."""
         name = current_study()
         try:
             info = queue.study_info(name) if name is not None else None
@@ -105,11 +112,15 @@ def create_app(queue: LabelQueue, token: str, study: str = "",
             info = None
         if info is None:
             return JSONResponse({"study": name, "pair": None})
-        p = queue.next_pair(info["study"])
+        p = queue.next_pair(info["study"], annotator.strip()[:100])
+        if prefetch is not None:
+            for ahead in queue.upcoming(info["study"], PREFETCH + 1):
+                if p is None or ahead.pair_id != p.pair_id:
+                    prefetch(ahead.segment)
         pair = None
         if p is not None:
-            clips = clip is not None and bool(p.segment.get("bank_hash")) and bool(p.segment.get("bank_path"))
-            pair = {"pair_id": p.pair_id, "round": p.round, "index": p.index, "segment": p.segment, "clips": clips}
+            pair = {"pair_id": p.pair_id, "round": p.round, "index": p.index, "segment": _shown(p.segment),
+                    "clips": clip is not None and _has_clips(p.segment)}
         return JSONResponse({**info, "description": style_description(info["style"]), "pair": pair})
 
     @app.post("/api/answer")
@@ -146,6 +157,20 @@ def create_app(queue: LabelQueue, token: str, study: str = "",
         return FileResponse(path, media_type="video/mp4")
 
     return app
+
+
+def _has_clips(segment: dict[str, Any]) -> bool:
+    """Whether the pair names what its clips render from: a bank, or inline qpos on both sides (an online trial's
+    pairs; labelling.clips.ClipCache.renderable)."""
+    if segment.get("bank_hash") and segment.get("bank_path"):
+        return True
+    return bool(segment.get("env")) and all("qpos" in segment.get(side, {}) for side in ("first", "second"))
+
+
+def _shown(segment: dict[str, Any]) -> dict[str, Any]:
+    """The pair as the page gets it: without inline qpos (tens of KB a pair, and only the clip renderer reads it)."""
+    return {k: ({kk: vv for kk, vv in v.items() if kk != "qpos"} if isinstance(v, dict) else v)
+            for k, v in segment.items()}
 
 
 def _refuse(reason: str) -> Response:

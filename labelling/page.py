@@ -69,7 +69,7 @@ function view(side, pair) {
 async function refresh() {
   clearTimeout(timer);
   try {
-    const r = await fetch('/api/state', {credentials: 'same-origin'});
+    const r = await fetch('/api/state?annotator=' + encodeURIComponent(annotator()), {credentials: 'same-origin'});
     if (!r.ok) throw new Error((await r.json()).error || r.statusText);
     const s = await r.json();
     $('error').textContent = '';

@@ -43,7 +43,8 @@ class LabelServer:
         self.token = token or secrets.token_urlsafe(24)
         self.sock = bind(host, port)
         self.host, self.port = self.sock.getsockname()[:2]
-        app = create_app(queue, self.token, study, clip=clips.clip if clips is not None else None)
+        app = create_app(queue, self.token, study, clip=clips.clip if clips is not None else None,
+                         prefetch=getattr(clips, "prefetch", None))
         self.server = uvicorn.Server(uvicorn.Config(app, log_level="warning", access_log=False))
         self._thread: threading.Thread | None = None
 

@@ -48,7 +48,7 @@ import os
 import time
 import uuid
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import ray
 from ray.exceptions import RayError
@@ -57,7 +57,11 @@ from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, Place
 
 from orchestration.actors import ProgressHubActor, RoleActor, TrialCoordinatorActor
 from orchestration.executors import ProgressFn, TrialOutcome, TrialRequest, describe_error
-from orchestration.ray_roles import COORDINATOR, LEARNER, check_devices, role_resources, trial_bundles, unwrap
+from orchestration.ray_roles import COORDINATOR, LABEL_QUEUE_ENV, LEARNER, check_devices, driver_label_queue, \
+    role_resources, trial_bundles, unwrap
+
+if TYPE_CHECKING:
+    from flora.config import TrialConfig
 
 log = logging.getLogger(__name__)
 PG_TICK_S = 0.02  # how often a waiting poll re-checks placement groups that are not ready yet
@@ -90,6 +94,7 @@ class _Trial:
     error: str = ""
     extra: dict[str, float] = field(default_factory=dict)
     trials_on_host: int = 0  # trials this host ran before this one (0: a fresh host)
+    env: dict[str, str] = field(default_factory=dict)  # the trial's environment, resolved at submit (_trial_env)
 
 
 class RayExecutor:
@@ -152,18 +157,19 @@ class RayExecutor:
         self._ensure_ray()
         tag = f"flora-{''.join(c if c.isalnum() else '-' for c in request.key)[:40]}-{uuid.uuid4().hex[:6]}"
         bundles = trial_bundles(res)
+        env = self._trial_env(cfg)
         host = self._warm_host(bundles)
         if host is not None:
             trial = _Trial(request, on_progress, tag, host.pg, bundles, role_resources(res), t0, coord=host.coord,
-                           trials_on_host=host.trials)
+                           trials_on_host=host.trials, env=env)
             self._trials[tag] = trial
-            trial.run_ref = host.coord.run_next.remote(tag, request.config, tag, self._trial_env(), time.time())
+            trial.run_ref = host.coord.run_next.remote(tag, request.config, tag, env, time.time())
             trial.t_start = time.perf_counter()
             trial.extra.update(pg_wait_s=0.0, reused_host=1.0)
             return
         _warn_if_too_big(bundles)
         pg = placement_group(bundles, strategy="PACK", name=tag)
-        self._trials[tag] = _Trial(request, on_progress, tag, pg, bundles, role_resources(res), t0)
+        self._trials[tag] = _Trial(request, on_progress, tag, pg, bundles, role_resources(res), t0, env=env)
 
     def free_slots(self) -> int:
         if any(t.coord is None for t in self._trials.values()):
@@ -256,7 +262,7 @@ class RayExecutor:
 
     def _start(self, trial: _Trial) -> None:
         trial.extra["pg_wait_s"] = time.perf_counter() - trial.t_submit
-        env = self._trial_env()
+        env = trial.env
         # The learner's process start and `import torch` (the biggest fixed cost; docs/reference-notes.md, 'Ray')
         # overlap the coordinator's start; it stays on its own bundle and gets its spec later.
         warm: Any = RoleActor.options(  # an actor handle: ray's stubs do not type .method.remote()
@@ -322,11 +328,13 @@ class RayExecutor:
         _teardown(trial.coord, trial.pg)
 
     # ------------------------------------------------------------------------------ warm hosts
-    def _trial_env(self) -> dict[str, str]:
+    def _trial_env(self, cfg: TrialConfig) -> dict[str, str]:
         from flora import cache
 
         env = {k: v for k, v in os.environ.items() if k.startswith("FLORA_")}
         env["FLORA_CACHE"] = str(cache.cache_root())  # resolved here: the driver's cwd decides the default
+        # likewise a human trial's label queue; always set ('' when scripted), so a warm host's last one never lingers
+        env[LABEL_QUEUE_ENV] = driver_label_queue(cfg)
         return env
 
     def _warm_host(self, bundles: list[dict[str, float]]) -> _Host | None:

@@ -22,11 +22,14 @@ the trial.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, cast
 
 import ray
@@ -35,11 +38,14 @@ from ray.util.scheduling_strategies import PlacementGroupSchedulingStrategy
 
 from flora.config import ResourcesConfig, TrialConfig
 from flora.errors import ConfigError, FloraError
+from flora.preferences.label_queue import QUEUE_ENV
 from flora.roles import EnvWorker, LearnerSpec, Oracle, OracleSpec, RewardLearner, WorkerSpec, contract_members
 from orchestration.actors import RoleActor
 
 COORDINATOR, ORACLE, LEARNER, FIRST_ENV = 0, 1, 2, 3
 MIN_CPU = 0.01  # Ray rejects all-zero bundles; a role configured with 0 CPUs gets this much
+# The trial's label queue as the driver resolved it (driver_label_queue), carried in the trial's environment.
+LABEL_QUEUE_ENV = QUEUE_ENV
 
 
 class RoleFailed(RuntimeError):
@@ -79,6 +85,20 @@ def trial_bundles(res: ResourcesConfig) -> list[dict[str, float]]:
     """The placement-group bundles of one trial: each one holds exactly its role's actor."""
     return [{"CPU": o["num_cpus"], **({"GPU": o["num_gpus"]} if "num_gpus" in o else {})}
             for o in role_resources(res)]
+
+
+def driver_label_queue(cfg: TrialConfig) -> str:
+    """A human trial's label queue as the driver names it ('' for a scripted one): the default ``oracle.queue: ''``
+    and a relative path are resolved in the driver's working directory, where inline trials find them and where a
+    person runs `flora label serve`. On Ray the trial's coordinator and oracle are actors whose working directory is
+    wherever Ray started its workers (another directory, or another machine), so the driver resolves the queue and
+    :meth:`RayRoles.oracle` hands it to the oracle. A URL is used as it is."""
+    if cfg.oracle.kind != "human":
+        return ""
+    from flora.preferences.label_queue import resolve_url
+
+    url = resolve_url(cfg.oracle.queue)
+    return url if "://" in url else str(Path(url).resolve())
 
 
 # ------------------------------------------------------------------------------------------ errors
@@ -301,7 +321,14 @@ class RayRoles:
         """The oracle on bundle 1. Never restarted: it counts the budget. A human oracle's ``label`` waits up to
         ``oracle.timeout_s`` for people by design, so its calls get that long (and a minute to store the
         timeouts) when it exceeds the executor's per-call bound: the oracle's own timeout must fire first, or
-        the round would be lost instead of reported as skipped."""
+        the round would be lost instead of reported as skipped. Its label queue is the one the driver resolved
+        (:func:`driver_label_queue`), not one resolved in this actor's working directory."""
+        queue = os.environ.get(LABEL_QUEUE_ENV, "")
+        if spec.oracle.kind == "human" and queue:
+            # the study keeps the name the spec gives it (a default name hashes the spec, the queue included), so
+            # a trial restarted inline, or on another executor, finds its answers again
+            spec = dataclasses.replace(spec, study=spec.study_name(),
+                                       oracle=dataclasses.replace(spec.oracle, queue=queue))
         actor = self._reuse("oracle", spec) or self._create("oracle", ORACLE, "oracle", spec)
         handle = RemoteRole(self, actor, "oracle", "oracle", Oracle)
         if spec.oracle.kind == "human":

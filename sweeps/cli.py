@@ -14,6 +14,7 @@ run SPEC`` works without flora_cli.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from pathlib import Path
@@ -92,6 +93,24 @@ def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def _default_label_queue(storage: str) -> Callable[[], None]:
+    """Human-oracle trials whose ``oracle.queue`` is '' queue their pairs in the sweep's Optuna database when that is
+    Postgres (its tables are prefixed ``flora_label_``, so they sit beside Optuna's), so that annotators elsewhere
+    on the cluster reach the same queue. Through the environment, not the config: the URL may carry a password,
+    which must not become an MLflow param, and the config names the study. An explicit $FLORA_LABEL_QUEUE wins.
+    Returns what puts the environment back (the command may run inside a longer-lived process)."""
+    from flora.preferences.label_queue import QUEUE_ENV
+
+    if not storage.startswith(("postgresql://", "postgresql+psycopg2://", "postgres://")) or os.environ.get(QUEUE_ENV):
+        return lambda: None
+    os.environ[QUEUE_ENV] = storage
+
+    def restore() -> None:
+        os.environ.pop(QUEUE_ENV, None)
+
+    return restore
+
+
 def cmd_sweep_run(args: argparse.Namespace) -> int:
     """Validate, then create-or-resume and run the sweep; print the best trials and dashboard commands."""
     from sweeps.preflight import check_stores
@@ -118,6 +137,7 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
     from sweeps.report import format_summary
 
     concurrency = 1 if args.executor == "inline" else (args.max_concurrency or sweep.max_concurrency)
+    restore_queue = _default_label_queue(storage)
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM -> the same clean stop as Ctrl-C
     executor = controller = None
@@ -136,6 +156,7 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+        restore_queue()
         if executor is not None:
             executor.shutdown()
     if result is not None:

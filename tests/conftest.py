@@ -12,6 +12,10 @@ import pytest
 def pytest_configure(config):
     # One intra-op thread: reproducible reductions and no oversubscription on the 2-core CI machine.
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Offscreen rendering, before anything imports MuJoCo: it picks its GL backend once, at import
+    # (https://mujoco.readthedocs.io/en/stable/python.html#rendering), so a test that renders in-process after
+    # another test imported MuJoCo without it would get GLFW, which aborts without a display.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import torch
 

@@ -197,6 +197,9 @@ class OracleConfig:
         "human: seconds a round waits for its answers; pairs unanswered by then count as skipped (and as asked)"))
     poll_s: Float = Field(default=0.5, gt=0.0, le=60.0, description=(
         "human: seconds between two looks at the label queue while a round waits"))
+    gold: Int = Field(default=0, ge=0, description=(
+        "human: gold pairs mixed into each round (held-out pairs the target reward orders by a wide margin) to "
+        "measure the annotators; never trained on, not counted in query.budget"))
 
     beta: Float = Field(default=-1.0, description=(
         "<= 0: rational; > 0: Bradley-Terry sampling with this inverse temperature"))
@@ -213,7 +216,7 @@ class OracleConfig:
 # The human oracle's own fields. A scripted trial never reads them (nor ``kind``, whose default it is), so they
 # stay out of every cache key and sweep key of scripted trials: those keys are what they were before the human
 # oracle existed (flora.config.TrialConfig.unread_fields, :func:`teacher_dict`).
-HUMAN_ORACLE_FIELDS = ("kind", "queue", "study", "timeout_s", "poll_s")
+HUMAN_ORACLE_FIELDS = ("kind", "queue", "study", "timeout_s", "poll_s", "gold")
 
 
 def teacher_dict(oracle: OracleConfig) -> dict[str, float]:

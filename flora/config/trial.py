@@ -97,6 +97,10 @@ class TrialConfig:
         _check(q.rounds <= q.budget, "query.rounds", f"must be <= budget ({q.budget}), got {q.rounds}")
         _check(q.segment <= spec.episode_len, "query.segment",
                f"must be <= the episode length of {self.env.name} ({spec.episode_len}), got {q.segment}")
+        # gold pairs come from a bank's held-out episodes and render from the bank; an online trial's pairs render
+        # from inline qpos, and mixing both in one round is not built
+        _check(not (self.oracle.gold and self.oracle.kind == "human" and self.mode == "online"), "oracle.gold",
+               "gold pairs are for offline trials (a human oracle's online pairs come from the replay buffer)")
         o = self.online
         if o.reward == "fixed":
             _check(bool(self.psi0.path) and self.psi0.path != "scratch", "online.reward",

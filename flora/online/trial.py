@@ -47,6 +47,7 @@ from flora.hardware import resolve_device
 from flora.loop import PreferenceLoop, RecentEpisodes, round_sizes
 from flora.metrics import MetricSink, NullSink
 from flora.online import checkpoint as ckpt
+from flora.online import human
 from flora.online.pretrain import SCRATCH, psi0_online_dir
 from flora.pretrain import PSI0_ROLE
 from flora.progress import Meter, Progress
@@ -114,6 +115,7 @@ class OnlineTrial:
                          device=self.device)
         self.buffer = ReplayBuffer(c.online.steps, s.obs_dim, s.act_dim, s.styles, self.style, device=self.device)
         self.env = registry.make(s.name, self.streams.seed("train-env"))
+        self.qpos = human.qpos_log(c, self.buffer, self.env)  # None unless a person must see the pairs
         self.act_rng = self.streams.rng("seed-actions")
         self.query_rng = self.streams.rng("queries")
         self.batch_gen = torch.Generator().manual_seed(self.streams.seed("batches"))
@@ -144,9 +146,13 @@ class OnlineTrial:
         self.curve: list[dict[str, float]] = []
         self.history: list[dict[str, float]] = []
 
-    def _make_oracle(self, budget: int, seed: int) -> None:
+    def _make_oracle(self, budget: int, seed: int, first_round: int = 0) -> None:
         c = self.cfg
-        self.oracle = self.roles.oracle(OracleSpec(c.oracle, max(1, budget), seed, style_weight=c.env.style_weight))
+        if c.oracle.kind == "human":  # the study this run and every resume of it ask in, from round first_round on
+            spec = human.oracle_spec(c, max(1, budget), seed, self.spec.name, self.style, first_round)
+        else:
+            spec = OracleSpec(c.oracle, max(1, budget), seed, style_weight=c.env.style_weight)
+        self.oracle = self.roles.oracle(spec)
 
     @property
     def labels_used(self) -> int:
@@ -196,7 +202,8 @@ class OnlineTrial:
         n = min(self.sizes[i], int(self.oracle.remaining))
         metrics: dict[str, float] = {}
         if n > 0:
-            loop = PreferenceLoop.from_config(c, self.learner, self.oracle,
+            oracle = self.oracle if self.qpos is None else human.ShowPhysics(self.oracle, self.buffer, self.qpos)
+            loop = PreferenceLoop.from_config(c, self.learner, oracle,
                                               RecentEpisodes(self.buffer, c.online.query_episodes), self.query_rng)
             # PEBBLE's first reward fit samples its queries uniformly (rll-research/BPref, train_PEBBLE.py)
             metrics = loop.round(n, selector="uniform" if i == 0 else None).metrics
@@ -228,6 +235,8 @@ class OnlineTrial:
             reward = r + c.env.style_weight * style
         self.buffer.add(obs, a, nxt, terminated, info["original"], [styles[n] for n in self.buffer.style_names],
                         self.episode, self.env.t - 1, reward, info["success"], episode_end=terminated or truncated)
+        if self.qpos is not None:
+            self.qpos.add(self.buffer, self.env.mj()[1].qpos)  # after the step, as the styles and a bank's physics
         self._ep_orig += info["original"]
         self._ep_style += style
         return nxt, bool(terminated or truncated)
@@ -283,8 +292,10 @@ class OnlineTrial:
         if self.learner is not None:
             adapter, prefs = self.learner.get_state(), self.learner.labelled_set()
         assert self.run_dir is not None  # run() saves only with a run directory
-        ckpt.save(self.run_dir, meta, self.agent.state_dict(), adapter, prefs,
-                  self.buffer.state_dict() if c.online.checkpoint_buffer else None)
+        buffer = self.buffer.state_dict() if c.online.checkpoint_buffer else None
+        if buffer is not None and self.qpos is not None:
+            buffer[human.QPOS] = self.qpos.state(self.buffer)
+        ckpt.save(self.run_dir, meta, self.agent.state_dict(), adapter, prefs, buffer)
 
     def _restore(self) -> None:
         c = self.cfg
@@ -301,12 +312,17 @@ class OnlineTrial:
         self.batch_gen.set_state(torch.tensor(m["batch_gen"], dtype=torch.uint8))
         if state["buffer"] is not None:
             self.buffer.load_state_dict(state["buffer"])
+            if self.qpos is not None and human.QPOS in state["buffer"]:
+                self.qpos.load(state["buffer"][human.QPOS])
         if self.learner is not None and state["adapter"] is not None:
             self.learner.resume(state["adapter"], state["preferences"])
         self.labels_before = int(m["labels_used"])
         if self.learned and self.labels_before:
             # The budget already spent stays spent: the new teacher holds only what is left.
-            self._make_oracle(c.query.budget - self.labels_before, self.streams.seed("teacher-resume", self.labels_before))
+            # A human one goes on in its study at the first round not finished (finished ones are never re-run).
+            self._make_oracle(c.query.budget - self.labels_before,
+                              self.streams.seed("teacher-resume", self.labels_before),
+                              human.rounds_asked(self.sizes, self.rounds_done))
 
     # ------------------------------------------------------------------ the run
     def run(self) -> dict[str, Any]:
@@ -364,6 +380,8 @@ class OnlineTrial:
     def _result(self, wall: float) -> dict[str, Any]:
         c = self.cfg
         final = {k: v for k, v in self.curve[-1].items() if k != "step"} if self.curve else {}
+        if self.oracle is not None:  # a human oracle's annotator measurements (human/...); nothing when scripted
+            final.update(self.oracle.summary())
         result: dict[str, Any] = {
             "mode": "online",
             "config": to_dict(c),

@@ -117,6 +117,10 @@ class ScriptedTeacher:
         self.thres_skip = margin * self.cfg.eps_skip
         self.thres_equal = margin * self.cfg.eps_equal
 
+    def summary(self) -> dict[str, float]:
+        """Nothing to report: the teacher's noise is its config (a human oracle reports its annotators here)."""
+        return {}
+
     # -- labelling ----------------------------------------------------------------------------------------------
     def target_returns(self, pairs: PairBatch) -> tuple[np.ndarray, np.ndarray]:
         """Per-step target rewards of both halves, (B, L) float64 each: original + style_weight * style."""

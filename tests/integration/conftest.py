@@ -12,8 +12,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
+import uuid
 
 import pytest
 
@@ -114,27 +116,42 @@ def mlflow_template(tmp_path_factory):
 PG = dict(host="127.0.0.1", port=5432, user="postgres", dbname="test")
 
 
-@pytest.fixture
-def databases():
-    """A fresh pair of databases (Optuna, MLflow) on 127.0.0.1:5432 as SQLAlchemy URLs, dropped afterwards;
-    skipped when Postgres is not reachable."""
-    import uuid
-
+@contextlib.contextmanager
+def _fresh_databases(names: list[str]):
+    """Create the Postgres databases ``names`` on 127.0.0.1:5432 and drop them afterwards, their backends
+    terminated first (a queue or storage may still hold connections); skips the test when Postgres is not
+    reachable."""
     psycopg2 = pytest.importorskip("psycopg2")
     try:
         conn = psycopg2.connect(connect_timeout=3, **PG)
     except psycopg2.OperationalError as exc:
         pytest.skip(f"Postgres on 127.0.0.1:5432 is not reachable: {exc}")
     conn.autocommit = True
-    names = [f"flora_sweep_{uuid.uuid4().hex[:10]}_{kind}" for kind in ("optuna", "mlflow")]
     with conn.cursor() as cur:
         for n in names:
             cur.execute(f'CREATE DATABASE "{n}"')
     try:
-        yield [f"postgresql+psycopg2://postgres@127.0.0.1:5432/{n}" for n in names]
+        yield names
     finally:
         with conn.cursor() as cur:
             for n in names:
                 cur.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (n,))
                 cur.execute(f'DROP DATABASE IF EXISTS "{n}"')
         conn.close()
+
+
+@pytest.fixture
+def databases():
+    """A fresh pair of databases (Optuna, MLflow) on 127.0.0.1:5432 as SQLAlchemy URLs, dropped afterwards;
+    skipped when Postgres is not reachable."""
+    tag = uuid.uuid4().hex[:10]
+    with _fresh_databases([f"flora_sweep_{tag}_{kind}" for kind in ("optuna", "mlflow")]) as names:
+        yield [f"postgresql+psycopg2://postgres@127.0.0.1:5432/{n}" for n in names]
+
+
+@pytest.fixture
+def label_database():
+    """A fresh Postgres database for one label queue, as a ``postgresql://`` URL, dropped afterwards (a queue
+    keeps one connection per thread: terminated first); skipped when Postgres is not reachable."""
+    with _fresh_databases([f"flora_labels_{uuid.uuid4().hex[:12]}"]) as (name,):
+        yield f"postgresql://postgres@127.0.0.1:5432/{name}"

@@ -31,11 +31,12 @@ pytest.importorskip("imageio_ffmpeg")
 
 from flora.config import trial_config  # noqa: E402
 from flora.preferences.label_queue import LabelQueue  # noqa: E402
-from flora.roles import InlineRoles  # noqa: E402
 from flora.trial import run_offline_trial  # noqa: E402
 from labelling.clips import ClipCache  # noqa: E402
 from labelling.serve import LabelServer  # noqa: E402
 from tests.integration.cdp import CDP  # noqa: E402
+from tests.integration.labelling_helpers import (  # noqa: E402
+    KeepLearner, expected_rows, labelled_rows)
 
 CHROMIUM = "/usr/bin/chromium"
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,19 +48,6 @@ PLAN = [("left", "click"), ("right", "ArrowRight"), ("equal", "click"), ("right"
         ("skip", "s"), ("equal", "ArrowDown"), ("right", "click"), ("left", "click"), ("equal", "=")]
 KEYS = {"ArrowLeft": ("ArrowLeft", 37), "ArrowRight": ("ArrowRight", 39), "ArrowDown": ("ArrowDown", 40),
         "s": ("KeyS", 83), "=": ("Equal", 187)}
-VALUE = {"left": 0.0, "right": 1.0, "equal": 0.5}
-
-
-class KeepLearner(InlineRoles):
-    """InlineRoles that remembers the trial's learner, so its labelled set can be read after the trial."""
-
-    def __init__(self):
-        self.learners = []
-
-    def learner(self, spec):
-        learner = super().learner(spec)
-        self.learners.append(learner)
-        return learner
 
 
 def _free_port() -> int:
@@ -124,23 +112,6 @@ def _answer(page: CDP, k: int, label: str, how: str, timeout: float = 300) -> st
     return pid
 
 
-def _expected(queue: LabelQueue, given: list[tuple[str, str]]) -> list[tuple]:
-    """(first episode, first start, second episode, second start, label value) of every non-skip answer."""
-    want = []
-    for pid, label in given:
-        seg = queue.pair(pid).segment
-        if label != "skip":
-            want.append((seg["first"]["episode"], seg["first"]["start"], seg["second"]["episode"],
-                         seg["second"]["start"], VALUE[label]))
-    return sorted(want)
-
-
-def _rows(labelled) -> list[tuple]:
-    return sorted((int(labelled.pairs.first.episode[i]), int(labelled.pairs.first.start[i]),
-                   int(labelled.pairs.second.episode[i]), int(labelled.pairs.second.start[i]),
-                   float(labelled.label[i])) for i in range(len(labelled)))
-
-
 def test_a_person_labels_a_trial_in_the_browser(tmp_path, monkeypatch):
     if not Path(CHROMIUM).exists():
         pytest.fail(f"{CHROMIUM} not found: apt-get install -y chromium")
@@ -197,8 +168,8 @@ def test_a_person_labels_a_trial_in_the_browser(tmp_path, monkeypatch):
     assert all(stored[pid].latency_s is not None for pid, _ in given)
     assert queue.study_info("browser")["waiting"] == 0
     # the trial's labelled set is exactly the non-skip answers: same segments, same label values
-    got = _rows(roles.learners[-1].labelled_set())
-    assert got == _expected(queue, given) and len(got) == 9
+    got = labelled_rows(roles.learners[-1].labelled_set())
+    assert got == expected_rows(queue, given) and len(got) == 9
     assert all(r.get("pref/timed_out") == 0.0 for r in result["rounds"])
     assert re.fullmatch(r"[0-9a-f]{24}", given[0][0])
     import matplotlib.image
@@ -287,4 +258,4 @@ def test_the_server_and_the_trial_restart_without_losing_or_reasking_a_pair(tmp_
     assert len({pid for pid, _ in given}) == 10
     done = json.loads(result_file.read_text())
     assert done["labels_used"] == 10
-    assert sorted(map(tuple, done["rows"])) == _expected(queue, given)
+    assert sorted(map(tuple, done["rows"])) == expected_rows(queue, given)

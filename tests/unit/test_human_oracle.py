@@ -148,3 +148,31 @@ def test_scripted_trials_keep_their_keys_and_psi0_is_always_scripted():
     h = trial_config(**{"oracle.kind": "human", "oracle.timeout_s": 10.0})
     assert {"oracle.kind", "oracle.timeout_s"} <= {k for k in flatten(to_dict(h)) if k not in h.unread_fields()}
     assert psi0_teacher_spec(h.oracle, 5, 0).oracle.kind == "scripted"
+
+
+def test_a_queue_written_before_the_table_prefix_keeps_its_answers(tmp_path):
+    """Queues made before the tables were prefixed (``flora_label_``) had bare ``studies``/``pairs``/``answers``:
+    opened now, their studies, pairs and answers are all there, and nothing is asked again."""
+    import sqlite3
+
+    path = tmp_path / "old.sqlite"
+    con = sqlite3.connect(path)
+    con.executescript("""
+        CREATE TABLE studies (study TEXT PRIMARY KEY, budget INTEGER NOT NULL, env TEXT NOT NULL,
+            style TEXT NOT NULL, created REAL NOT NULL);
+        CREATE TABLE pairs (pair_id TEXT PRIMARY KEY, study TEXT NOT NULL REFERENCES studies(study),
+            round INTEGER NOT NULL, idx INTEGER NOT NULL, segment TEXT NOT NULL, asked_at REAL NOT NULL,
+            served_at REAL, UNIQUE (study, round, idx));
+        CREATE TABLE answers (pair_id TEXT PRIMARY KEY REFERENCES pairs(pair_id), label TEXT NOT NULL,
+            annotator TEXT NOT NULL, latency_s REAL, answered_at REAL NOT NULL, timed_out INTEGER NOT NULL DEFAULT 0);
+    """)
+    pid = pair_id("s", 0, 0)
+    con.execute("INSERT INTO studies VALUES ('s', 3, 'walker-walk', 'upright', 1.0)")
+    con.execute("INSERT INTO pairs VALUES (?, 's', 0, 0, '{}', 1.0, NULL)", (pid,))
+    con.execute("INSERT INTO answers VALUES (?, 'right', 'ann', 2.0, 3.0, 0)", (pid,))
+    con.commit()
+    con.close()
+    q = LabelQueue(str(path))
+    assert q.studies() == ["s"] and q.answers([pid])[pid].label == "right"
+    assert q.study_info("s")["asked"] == 1 and q.enqueue("s", 0, [{}]) == [pid]  # the same pair, not a new one
+    assert len(LabelQueue(str(path)).studies()) == 1  # adopted once: a second open copies nothing again
