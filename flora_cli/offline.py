@@ -171,8 +171,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     spec = Path(sweeps.__file__).resolve().parent / "quickstart.yaml"
     from flora_cli.main import main
 
-    warm = ["--warm-hosts"] if args.executor == "ray" else []  # one machine: trials reuse each other's processes
-    code = main(["sweep", "run", str(spec), "--executor", args.executor, *warm] + (["--smoke"] if args.smoke else []))
+    # on Ray, trials reuse each other's processes (warm hosts, flora sweep run's default)
+    code = main(["sweep", "run", str(spec), "--executor", args.executor] + (["--smoke"] if args.smoke else []))
     if code != 0:
         return code
     name = "quickstart-smoke" if args.smoke else "quickstart"

@@ -22,14 +22,18 @@ shutdown``) for the sweep controller (docs/reference-notes.md, 'Architecture' an
   After a trial that failed, was pruned or timed out, the executor kills the coordinator (its children share
   its fate as their owner) and removes the placement group, which also kills anything left on its bundles (the
   warm learner included): no trial leaks resources.
-* **Warm hosts** (``reuse_hosts``, opt-in: ``flora sweep run --warm-hosts``; Tune's ``reuse_actors``). After a trial that finished cleanly
-  its placement group and coordinator are parked, the coordinator keeping its learner and oracle actors idle
-  (``RayRoles(idle=...)``); the next trial with the same bundles runs on that host (``TrialHost.run_next``) and
-  its roles are rebuilt from the new specs in the same processes (``RoleHost.reset``): no placement group to
-  reserve and no process to start or ``import torch`` in. Env workers are never reused (a restarted actor would
-  come back with its first spec). A parked host is checked to answer before reuse; hosts of another shape are
-  torn down when a trial needs a new placement group, and all of them at ``shutdown``. Isolation is tested: the
-  same trial on a fresh host and on a host that ran another trial gives bitwise the same result.
+* **Warm hosts** (``reuse_hosts``; on by default in ``flora sweep run``, off with ``--no-warm-hosts``; Tune's
+  ``reuse_actors``). After a trial that finished cleanly its placement group and coordinator are parked, the
+  coordinator keeping its learner and oracle actors idle (``RayRoles(idle=...)``); the next trial with the same
+  bundles runs on that host (``TrialHost.run_next``) and its roles are rebuilt from the new specs in the same
+  processes (``RoleHost.reset``): no placement group to reserve and no process to start or ``import torch`` in.
+  Env workers are never reused (a restarted actor would come back with its first spec). A parked host is checked
+  to answer before reuse; hosts of another shape are torn down when a trial needs a new placement group, and all
+  of them at ``shutdown``. Isolation is tested: the same trial on a fresh host and on a host that ran another
+  trial gives bitwise the same result. A reused host's actors keep the names of the trial that started it, so
+  the trial a host runs *now* is the name of its coordinator's running task (``<tag of the trial>/run``, for
+  ``run`` and ``run_next`` alike; the state API's tasks); the cluster drill (tests/integration/
+  test_cluster_drill.py) finds a running trial's node that way and kills the node under a trial on a reused host.
 * **Progress and pruning.** Coordinators report every ``sink.log`` to one ``ProgressHub`` actor;
   ``poll`` drains it and calls ``on_progress(key, step, metrics)`` in the caller's thread, always
   before the outcome of that trial. If the callback returns True the trial is stopped at once
@@ -111,9 +115,11 @@ class RayExecutor:
       reuse_hosts: keep a trial's placement group and processes for the next trial with the same bundles (Tune's
         ``reuse_actors``): its coordinator, learner and oracle processes are reused, each role rebuilt from the new
         trial's spec. Only hosts of trials that finished cleanly are kept; a failed, pruned or timed-out trial's
-        host is torn down. Off by default (``flora sweep run --warm-hosts``, ``flora demo`` on): a reused host keeps
-        the actor names of the trial that started it, and the cluster drill, which finds a running trial's node by
-        those names, does not yet cover node loss under a reused host.
+        host is torn down. ``flora sweep run`` turns it on (``--no-warm-hosts`` off); this constructor's default
+        stays False, so a library caller gets a fresh host per trial (full teardown after each, as the tests and
+        ``bench/orchestration.py`` that measure fresh hosts expect) unless it asks. The trial a host runs now is
+        named by its coordinator's running task (``<tag>/run``; module docstring), which the cluster drill uses
+        to cover node loss under a reused host.
     """
 
     def __init__(self, max_concurrency: int = 1, address: str | None = None, *, pg_timeout_s: float = 600.0,
@@ -163,7 +169,9 @@ class RayExecutor:
             trial = _Trial(request, on_progress, tag, host.pg, bundles, role_resources(res), t0, coord=host.coord,
                            trials_on_host=host.trials, env=env)
             self._trials[tag] = trial
-            trial.run_ref = host.coord.run_next.remote(tag, request.config, tag, env, time.time())
+            # named after the trial it runs (a reused host's actors keep the names of its first trial)
+            trial.run_ref = host.coord.run_next.options(name=f"{tag}/run").remote(
+                tag, request.config, tag, env, time.time())
             trial.t_start = time.perf_counter()
             trial.extra.update(pg_wait_s=0.0, reused_host=1.0)
             return
@@ -274,7 +282,7 @@ class RayExecutor:
             name=f"{trial.tag}/coordinator", **trial.role_opts[COORDINATOR],
         ).remote(trial.tag, trial.request.config, trial.pg, self._hub, trial.tag, env, self.timeouts, time.time(),
                  warm)
-        trial.run_ref = trial.coord.run.remote()
+        trial.run_ref = trial.coord.run.options(name=f"{trial.tag}/run").remote()
         trial.t_start = time.perf_counter()
 
     def _pump_progress(self) -> None:

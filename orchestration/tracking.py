@@ -80,6 +80,10 @@ def trial_params(configs: Sequence[Any]) -> dict[str, Any]:
     unread = cfg.unread_fields()
     flat = {k: v for k, v in flatten(to_dict(cfg)).items() if k not in unread}
     flat["seed"] = ",".join(str(c.seed) for c in configs)
+    if flat.get("oracle.queue"):  # a postgresql:// label queue may carry a password: never an MLflow param
+        from flora.preferences.label_queue import redact
+
+        flat["oracle.queue"] = redact(str(flat["oracle.queue"]))
     return flat
 
 

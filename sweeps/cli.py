@@ -41,9 +41,12 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                           "inline (one at a time in this process, without Ray)")
     run.add_argument("--inline", dest="executor", action="store_const", const="inline",
                      help="the same as --executor inline")
-    run.add_argument("--warm-hosts", action="store_true",
-                     help="Ray: run each trial on the processes of a finished trial with the same resources (no "
+    run.add_argument("--no-warm-hosts", dest="warm_hosts", action="store_false",
+                     help="Ray: give every trial a fresh placement group and fresh processes. By default (warm "
+                          "hosts) a trial runs on the processes of a finished trial with the same resources (no "
                           "placement group to reserve, no process to start); roles are rebuilt per trial")
+    run.add_argument("--warm-hosts", dest="warm_hosts", action="store_true", default=True,
+                     help="accepted for old command lines and does nothing: warm hosts are the default")
     run.add_argument("--max-concurrency", type=int, default=None, metavar="N", help="trial runs in flight (Ray)")
     run.add_argument("--storage", default=None, metavar="URL",
                      help=f"Optuna storage (overrides ${STORAGE_ENV} and the spec; default sqlite:///.flora/optuna.db)")
@@ -86,7 +89,7 @@ def _executor(args, max_concurrency: int):
     except ImportError as exc:
         print(f"flora: warning: the Ray executor is not available ({exc}); running trials inline", file=sys.stderr)
         return InlineExecutor()
-    return RayExecutor(max_concurrency, reuse_hosts=bool(getattr(args, "warm_hosts", False)))
+    return RayExecutor(max_concurrency, reuse_hosts=bool(getattr(args, "warm_hosts", True)))
 
 
 def _raise_interrupt(signum, frame) -> None:

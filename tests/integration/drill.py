@@ -424,6 +424,10 @@ class LoopbackStack:
     def alive_actors(self) -> list[dict]:
         return self._state("actors", {"state": "ALIVE"})
 
+    def running_tasks(self) -> list[dict]:
+        """Tasks RUNNING right now (actor tasks included: ``name``, ``actor_id``, ``node_id``, ...)."""
+        return self._state("tasks", {"state": "RUNNING"})
+
     def kill_node(self, name: str) -> list[int]:
         """A machine loss: SIGKILL, all at once, the node's ``ray start`` group (raylet, agents, log
         monitor) and every process of the node outside it (its Ray workers, which run in process

@@ -14,7 +14,11 @@
   fresh Postgres database (tests/integration/drill.py LoopbackStack, all on 127.0.0.1). The smoke sweep of
   ``sweeps/quickstart.yaml`` goes in with ``ray job submit``; the drill stops the job mid-trial
   (``ray job stop``) and resubmits it (= resume), then kills the node running a trial (a machine
-  loss: SIGKILL to all of its processes) and adds a replacement node, as an autoscaler would. Then
+  loss: SIGKILL to all of its processes) and adds a replacement node, as an autoscaler would. The
+  sweep runs with warm hosts (the default), and the killed trial runs on a reused host: the host of
+  the trial that completed before it. A reused host's actors keep the names of the trial that started
+  it, so the drill takes the trial a host runs now from its coordinator's running task (RayExecutor
+  names it ``<trial tag>/run``), cross-checked with the one RUNNING Optuna trial. Then
   it checks that every trial completed exactly once, that Optuna states and MLflow run statuses are
   true, and that artifacts are readable through the MLflow server. Every fault and check is a
   ``DRILL:`` line (``pytest -s``; also ``drill.log`` under the test's tmp dir, printed on failure).
@@ -59,6 +63,7 @@ SPEC = ROOT / "sweeps" / "quickstart.yaml"
 # every wait of the drill ends by then (typical run: 130-170 s on 2 loaded cores; 420 s ran out once
 # with the host stealing 70 % of the CPU)
 DRILL_BUDGET_S = 560
+# Warm hosts are on (flora sweep run's default): the node loss hits a trial on a reused host.
 ENTRYPOINT = ["flora", "sweep", "run", str(SPEC), "--smoke", "--max-concurrency", "1"]
 
 
@@ -788,21 +793,48 @@ def test_cluster_drill(tmp_path):
             except KeyError:
                 return []
 
-        def running_on(node: str) -> dict[str, list[str]]:
-            """trial number -> roles of that trial's live actors on ``node`` (actor ``flora-<n>-s<seed>-<id>/<role>``)."""
+        def trial_of(tag: str) -> int:
+            """The trial number in a RayExecutor tag ``flora-<n>-s<seed>-<id>`` (actor and task names begin so)."""
+            return int(tag.split("-")[1])
+
+        def running_on(node: str) -> dict[int, dict]:
+            """trial number -> {"host": the trial whose tag the host's actors carry, "roles": the host's live role
+            actors} for each trial a coordinator on ``node`` is running now.
+
+            A warm host's coordinator, learner and oracle keep the names of the trial that started the host, so the
+            trial it runs *now* comes from its running task, which RayExecutor names ``<trial tag>/run`` (``run``
+            on a fresh host, ``run_next`` on a reused one); role actors made for this trial (env workers, never
+            reused) carry its own tag."""
             nid = stack.node_id(node)
-            out: dict[str, list[str]] = {}
-            for a in stack.alive_actors():
-                name = a.get("name") or ""
-                if a.get("node_id") == nid and name.startswith("flora-"):
-                    out.setdefault(name.split("-")[1], []).append(name.rsplit("/", 1)[1])
+            mine = [a for a in stack.alive_actors()
+                    if a.get("node_id") == nid and str(a.get("name") or "").startswith("flora-")]
+            roles: dict[str, list[str]] = {}
+            for a in mine:
+                tag, role = a["name"].rsplit("/", 1)
+                roles.setdefault(tag, []).append(role)
+            coords = {a["actor_id"]: a["name"].rsplit("/", 1)[0] for a in mine if a["name"].endswith("/coordinator")}
+            out: dict[int, dict] = {}
+            for task in stack.running_tasks():
+                name, host = str(task.get("name") or ""), coords.get(task.get("actor_id"))
+                if host is None or not (name.startswith("flora-") and name.endswith("/run")):
+                    continue
+                tag = name[:-len("/run")]
+                out[trial_of(tag)] = {"host": trial_of(host), "roles": [
+                    r for t in dict.fromkeys((host, tag)) for r in roles.get(t, []) if r != "coordinator"]}
             return out
 
-        def mid_trial(node: str, number: int):
-            """True once trial ``number`` runs on ``node`` past its start: coordinator plus a role actor."""
-            roles = running_on(node).get(str(number), [])
-            return "coordinator" in roles and any(r.split(".")[0] in ("env0", "oracle", "learner")
-                                                  for r in roles if r != "learner.warm")
+        def mid_trial(node: str, number: int) -> dict | None:
+            """``running_on(node)[number]`` once trial ``number``, the one RUNNING Optuna trial (the drill runs
+            one at a time), runs on ``node`` past its start: its coordinator's task runs it there and a role
+            actor is up (on a fresh host one the coordinator made, not only the warm learner the executor
+            started beside it; on a reused host the earlier trial's roles, being rebuilt for this one)."""
+            run = running_on(node).get(number)
+            if run is None or [t.number for t in trials() if t.state == TrialState.RUNNING] != [number]:
+                return None
+            kinds = ("env0", "oracle", "learner")
+            fresh = run["host"] == number
+            made = [r for r in run["roles"] if r.split(".")[0] in kinds and not (fresh and r == "learner.warm")]
+            return run if made else None
 
         def state(number: int) -> str:
             return next((t.state.name for t in trials() if t.number == number), "absent")
@@ -836,8 +868,15 @@ def test_cluster_drill(tmp_path):
         def second_trial_mid():
             done = [t for t in trials() if t.state == TrialState.COMPLETE]
             live = [t for t in trials() if t.state == TrialState.RUNNING]
-            return done and live and mid_trial("worker-1", live[0].number) and live[0].number
-        victim = wait_for(second_trial_mid, bound(180), "a trial running on worker-1 after one COMPLETE", every_s=0.3)
+            run = done and len(live) == 1 and mid_trial("worker-1", live[0].number)
+            return run and (live[0].number, run)
+        victim, victim_run_on = wait_for(second_trial_mid, bound(180), "a trial running on worker-1 after one COMPLETE",
+                                         every_s=0.3)
+        # Warm hosts are flora sweep run's default: the trial after a COMPLETE one runs on that trial's host.
+        host_trial = victim_run_on["host"]
+        assert host_trial != victim, f"trial {victim} ran on a fresh host, not a reused one: {victim_run_on}"
+        stack.say(f"trial {victim} runs on worker-1 on the warm host of trial {host_trial} (its actors "
+                  f"{victim_run_on['roles']} carry that trial's names or its own)")
         n_procs, n_socks, foreign = stack.check_loopback()
         stack.say(f"checked loopback: {n_procs} stack processes hold {n_socks} IP sockets, "
                   f"{len(foreign)} not on 127.0.0.1")
@@ -848,7 +887,8 @@ def test_cluster_drill(tmp_path):
         killed = stack.kill_node("worker-1")
         faults.append("node loss")
         stack.say(f"injected node loss: SIGKILL to worker-1 ({len(killed)} processes) with trial {victim} running "
-                  f"(the sweep's ProgressHub ran on {', '.join(hubs) or 'no node'})")
+                  f"on the reused host of trial {host_trial} (the sweep's ProgressHub ran on "
+                  f"{', '.join(hubs) or 'no node'})")
         stack.start_worker("worker-2", num_cpus=2)
         stack.say("replacement node worker-2 started (what an autoscaler or a Kubernetes ReplicaSet does)")
 
@@ -870,6 +910,7 @@ def test_cluster_drill(tmp_path):
         assert not lost, f"failed trials never completed: {lost}; {states}"
         assert not [n for n, s in states.items() if s in ("RUNNING", "WAITING")], states
         assert states[0] == "FAIL" and states[victim] == "FAIL", states
+        assert states[host_trial] == "COMPLETE", f"the reused host's first trial finished cleanly: {states}"
         retried = {t.user_attrs.get("retry_of") for t in complete}
         assert {0, victim} <= retried, f"each fault's trial completed as its retry: {retried}"
         stack.say(f"checked COMPLETE={len(complete)} (run_cap {run_cap}) duplicates={dupes} lost={len(lost)} "

@@ -295,3 +295,14 @@ def test_a_postgres_sweep_queues_human_pairs_in_its_own_database(label_database,
     monkeypatch.setenv(lq.QUEUE_ENV, "/elsewhere.sqlite")
     _default_label_queue(label_database)
     assert lq.resolve_url("") == "/elsewhere.sqlite"  # an explicit queue wins
+
+
+def test_a_queue_password_never_becomes_an_mlflow_param():
+    from flora.config import trial_config
+    from orchestration.tracking import trial_params
+
+    url = "postgresql+psycopg2://flora:s3cret@db.example:5432/labels"
+    cfg = trial_config({"oracle": {"kind": "human", "queue": url}})
+    params = trial_params([cfg])
+    assert params["oracle.queue"] == "postgresql+psycopg2://flora:***@db.example:5432/labels"
+    assert "s3cret" not in repr(params)
