@@ -24,6 +24,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 
 from flora.errors import DataError
 from flora.preferences.label_queue import LABELS, LabelQueue
+from labelling.clips import ClipCache
 from labelling.page import PAGE, SCRIPT, STYLE
 
 COOKIE = "flora_label_token"
@@ -120,7 +121,7 @@ def create_app(queue: LabelQueue, token: str, study: str = "",
         pair = None
         if p is not None:
             pair = {"pair_id": p.pair_id, "round": p.round, "index": p.index, "segment": _shown(p.segment),
-                    "clips": clip is not None and _has_clips(p.segment)}
+                    "clips": clip is not None and ClipCache.renderable(p.segment)}
         return JSONResponse({**info, "description": style_description(info["style"]), "pair": pair})
 
     @app.post("/api/answer")
@@ -157,14 +158,6 @@ def create_app(queue: LabelQueue, token: str, study: str = "",
         return FileResponse(path, media_type="video/mp4")
 
     return app
-
-
-def _has_clips(segment: dict[str, Any]) -> bool:
-    """Whether the pair names what its clips render from: a bank, or inline qpos on both sides (an online trial's
-    pairs; labelling.clips.ClipCache.renderable)."""
-    if segment.get("bank_hash") and segment.get("bank_path"):
-        return True
-    return bool(segment.get("env")) and all("qpos" in segment.get(side, {}) for side in ("first", "second"))
 
 
 def _shown(segment: dict[str, Any]) -> dict[str, Any]:

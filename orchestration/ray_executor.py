@@ -59,9 +59,10 @@ from ray.exceptions import RayError
 from ray.util.placement_group import placement_group, remove_placement_group
 from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy, PlacementGroupSchedulingStrategy
 
+from flora.preferences.label_queue import QUEUE_ENV
 from orchestration.actors import ProgressHubActor, RoleActor, TrialCoordinatorActor
 from orchestration.executors import ProgressFn, TrialOutcome, TrialRequest, describe_error
-from orchestration.ray_roles import COORDINATOR, LABEL_QUEUE_ENV, LEARNER, check_devices, driver_label_queue, \
+from orchestration.ray_roles import COORDINATOR, LEARNER, check_devices, driver_label_queue, \
     role_resources, trial_bundles, unwrap
 
 if TYPE_CHECKING:
@@ -342,7 +343,7 @@ class RayExecutor:
         env = {k: v for k, v in os.environ.items() if k.startswith("FLORA_")}
         env["FLORA_CACHE"] = str(cache.cache_root())  # resolved here: the driver's cwd decides the default
         # likewise a human trial's label queue; always set ('' when scripted), so a warm host's last one never lingers
-        env[LABEL_QUEUE_ENV] = driver_label_queue(cfg)
+        env[QUEUE_ENV] = driver_label_queue(cfg)
         return env
 
     def _warm_host(self, bundles: list[dict[str, float]]) -> _Host | None:

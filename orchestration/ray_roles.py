@@ -44,8 +44,6 @@ from orchestration.actors import RoleActor
 
 COORDINATOR, ORACLE, LEARNER, FIRST_ENV = 0, 1, 2, 3
 MIN_CPU = 0.01  # Ray rejects all-zero bundles; a role configured with 0 CPUs gets this much
-# The trial's label queue as the driver resolved it (driver_label_queue), carried in the trial's environment.
-LABEL_QUEUE_ENV = QUEUE_ENV
 
 
 class RoleFailed(RuntimeError):
@@ -323,7 +321,7 @@ class RayRoles:
         timeouts) when it exceeds the executor's per-call bound: the oracle's own timeout must fire first, or
         the round would be lost instead of reported as skipped. Its label queue is the one the driver resolved
         (:func:`driver_label_queue`), not one resolved in this actor's working directory."""
-        queue = os.environ.get(LABEL_QUEUE_ENV, "")
+        queue = os.environ.get(QUEUE_ENV, "")  # the driver's queue (driver_label_queue)
         if spec.oracle.kind == "human" and queue:
             # the study keeps the name the spec gives it (a default name hashes the spec, the queue included), so
             # a trial restarted inline, or on another executor, finds its answers again

@@ -102,9 +102,9 @@ def _default_label_queue(storage: str) -> Callable[[], None]:
     on the cluster reach the same queue. Through the environment, not the config: the URL may carry a password,
     which must not become an MLflow param, and the config names the study. An explicit $FLORA_LABEL_QUEUE wins.
     Returns what puts the environment back (the command may run inside a longer-lived process)."""
-    from flora.preferences.label_queue import QUEUE_ENV
+    from flora.preferences.label_queue import QUEUE_ENV, is_postgres
 
-    if not storage.startswith(("postgresql://", "postgresql+psycopg2://", "postgres://")) or os.environ.get(QUEUE_ENV):
+    if not is_postgres(storage) or os.environ.get(QUEUE_ENV):
         return lambda: None
     os.environ[QUEUE_ENV] = storage
 

@@ -32,17 +32,17 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from flora.preferences.label_queue import Annotation
+from flora.preferences.oracle import step_targets
 from flora.types import PairBatch
 
 CATEGORIES = ("left", "right", "equal")
 
 
 def target_returns(pairs: PairBatch, style_weight: float) -> tuple[np.ndarray, np.ndarray]:
-    """(B,) undiscounted target returns of both halves, float64: the sum of ``original + style_weight * style``."""
-    w = float(style_weight)
-    r1 = (pairs.first.original.astype(np.float64) + w * pairs.first.style.astype(np.float64)).sum(axis=1)
-    r2 = (pairs.second.original.astype(np.float64) + w * pairs.second.style.astype(np.float64)).sum(axis=1)
-    return r1, r2
+    """(B,) undiscounted target returns of both halves, float64: the scripted teacher's per-step target
+    (:func:`flora.preferences.oracle.step_targets`) summed over the segment."""
+    r1, r2 = step_targets(pairs, style_weight)
+    return r1.sum(axis=1), r2.sum(axis=1)
 
 
 def target_label(pairs: PairBatch, style_weight: float) -> list[str]:

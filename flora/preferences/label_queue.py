@@ -127,6 +127,11 @@ def resolve_url(url: str) -> str:
     return url
 
 
+def is_postgres(url: str) -> bool:
+    """Whether ``url`` names a Postgres database (libpq's and SQLAlchemy's spellings)."""
+    return url.startswith(("postgresql://", "postgresql+psycopg2://", "postgres://"))
+
+
 def redact(url: str) -> str:
     """``url`` without its password (printed, logged): ``postgresql://user:secret@host/db`` -> ``user:***@``."""
     return re.sub(r"(://[^:/@]+):[^@]*@", r"\1:***@", url)
@@ -137,7 +142,7 @@ class LabelQueue:
 
     def __init__(self, url: str = ""):
         self.url = resolve_url(url)
-        self._pg = self.url.startswith(("postgresql://", "postgresql+psycopg2://", "postgres://"))
+        self._pg = is_postgres(self.url)
         self._local = threading.local()
         self._lock = threading.Lock()
         if not self._pg:

@@ -48,6 +48,15 @@ class PreferenceOracle(Protocol):
     def used(self) -> int: ...
 
 
+def step_targets(pairs: PairBatch, style_weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-step target rewards of both halves of ``pairs``, (B, L) float64 each: original + style_weight * style
+    (FLoRA's target; what the scripted teacher labels by and a human oracle's answers are scored against)."""
+    w = float(style_weight)
+    r1 = pairs.first.original.astype(np.float64) + w * pairs.first.style.astype(np.float64)
+    r2 = pairs.second.original.astype(np.float64) + w * pairs.second.style.astype(np.float64)
+    return r1, r2
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     """Numerically stable logistic function: exp(-log(1 + exp(-x))), no overflow for any finite x."""
     return np.exp(-np.logaddexp(0.0, -x))
@@ -124,10 +133,7 @@ class ScriptedTeacher:
     # -- labelling ----------------------------------------------------------------------------------------------
     def target_returns(self, pairs: PairBatch) -> tuple[np.ndarray, np.ndarray]:
         """Per-step target rewards of both halves, (B, L) float64 each: original + style_weight * style."""
-        w = self.style_weight
-        r1 = pairs.first.original.astype(np.float64) + w * pairs.first.style.astype(np.float64)
-        r2 = pairs.second.original.astype(np.float64) + w * pairs.second.style.astype(np.float64)
-        return r1, r2
+        return step_targets(pairs, self.style_weight)
 
     def label(self, pairs: PairBatch) -> PreferenceLabels:
         """Label B pairs. Costs B units of budget.
