@@ -62,7 +62,10 @@ def parse_args(argv=None) -> argparse.Namespace:
 def trial_dict(a: argparse.Namespace) -> dict:
     return {"env": {"name": a.env}, "bank": {"steps": a.bank_steps}, "psi0": {"queries": a.psi0_queries},
             "query": {"budget": a.budget, "rounds": a.rounds},
-            "eval": {"pairs": a.eval_pairs, "epic_transitions": a.epic_transitions}}
+            "eval": {"pairs": a.eval_pairs, "epic_transitions": a.epic_transitions},
+            # one thread on both sides: auto would give the inline trial every core and the Ray learner the one
+            # CPU it reserves, and the ratio would measure threads, not orchestration
+            "resources": {"learner_threads": 1}}
 
 
 def timed_ray_trial(ex, key: str, cfg: dict) -> tuple[float, dict]:

@@ -333,34 +333,57 @@ def bench_peft(args: argparse.Namespace, ens: RewardEnsemble) -> None:
 # ---------------------------------------------------------------------------------------------- (e)
 
 def bench_trial(args: argparse.Namespace, ens: RewardEnsemble) -> None:
-    """(e) one ``flora adapt`` trial at budget 100 on walker, defaults otherwise (target <= 10 s).
+    """(e) one ``flora adapt`` trial at budget 100 on walker, defaults otherwise (targets: <= 5 s in-process,
+    <= 7 s as a fresh CLI process).
 
-    The bank and ψ0 are built first (cached by content hash, as every later trial finds them), then timed:
-    the whole CLI command in a fresh process (imports included, what a user waits for) and the trial
-    in-process with bf16 training (the default) vs fp32, with the share spent in reward training.
+    The bank and ψ0 are built first (cached by content hash, as every later trial finds them), then timed, each
+    way alternately ``--repeats`` times (median printed): the whole CLI command in a fresh process (imports
+    included, what a user waits for) with the default threads (``resources.learner_threads`` 0 = every CPU of the
+    process) and with one thread (the default before), and the trial in-process, default threads and one thread,
+    bf16 training (the default) and fp32. This section ignores ``--threads``: the trial's own setting is measured.
     """
+    import os
+    import statistics
+
     from flora.config import trial_config
     from flora.trial import run_offline_trial
 
-    def trial(bf16: bool) -> dict:
-        return run_offline_trial(trial_config(**{"query.budget": 100, "reward.bf16": bf16}))
+    def trial(bf16: bool, threads: int) -> dict:
+        return run_offline_trial(trial_config(**{"query.budget": 100, "reward.bf16": bf16,
+                                                 "resources.learner_threads": threads}))
 
-    trial(True), trial(False)  # warm the cache (bank, both ψ0s, ψ0 metrics)
+    trial(True, 1), trial(False, 1)  # warm the cache (bank, both ψ0s, ψ0 metrics)
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}  # auto: every CPU, as for a user
     cmd = [sys.executable, "-m", "flora_cli", "adapt", "--env", "walker", "--method", "flora", "--budget", "100"]
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True, cwd=Path.cwd())
-    record("e/trial_cli_wall_s", time.perf_counter() - t0, "{:.1f} s  (flora adapt, fresh process, warm cache)")
-    rows = {}
-    for bf16 in (True, False):
-        t0 = time.perf_counter()
-        r = trial(bf16)
-        rows[bf16] = (time.perf_counter() - t0, r)
-    record("e/trial_inprocess_bf16_s", rows[True][0], "{:.1f} s")
-    record("e/trial_inprocess_fp32_s", rows[False][0], "{:.1f} s")
-    record("e/trial_fp32_over_bf16", rows[False][0] / rows[True][0], "{:.2f}x")
-    for bf16, (_, r) in rows.items():
-        steps = sum(x.get("reward/steps", 0) for x in r["rounds"])
-        record(f"e/{'bf16' if bf16 else 'fp32'}_train_steps", steps, "{:.0f} Adam steps")
+    runs: dict[str, list[float]] = {}
+    steps: dict[str, float] = {}
+    ways = {"cli_auto": None, "cli_1thread": 1, "inprocess_bf16_auto": (True, 0),
+            "inprocess_bf16_1thread": (True, 1), "inprocess_fp32_auto": (False, 0)}
+    for _ in range(max(1, args.repeats)):
+        for name, how in ways.items():
+            t0 = time.perf_counter()
+            if name.startswith("cli"):
+                extra = [] if how is None else ["--set", f"resources.learner_threads={how}"]
+                subprocess.run(cmd + extra, check=True, capture_output=True, cwd=Path.cwd(), env=env)
+            else:
+                r = trial(*how)
+                steps[name] = sum(x.get("reward/steps", 0) for x in r["rounds"])
+            runs.setdefault(name, []).append(time.perf_counter() - t0)
+    torch.set_num_threads(args.threads)  # the trials set it process-wide
+    med = {k: statistics.median(v) for k, v in runs.items()}
+    cpus = len(os.sched_getaffinity(0))
+    record("e/trial_cli_wall_s", med["cli_auto"], f"{{:.1f}} s  (flora adapt, fresh process, warm cache, {cpus} "
+           f"threads; runs {', '.join(f'{x:.1f}' for x in runs['cli_auto'])})")
+    record("e/trial_cli_1thread_wall_s", med["cli_1thread"], "{:.1f} s  (the same, one thread: the old default)")
+    record("e/trial_inprocess_bf16_s", med["inprocess_bf16_auto"],
+           f"{{:.1f}} s  (runs {', '.join(f'{x:.1f}' for x in runs['inprocess_bf16_auto'])})")
+    record("e/trial_inprocess_bf16_1thread_s", med["inprocess_bf16_1thread"], "{:.1f} s")
+    record("e/trial_inprocess_fp32_s", med["inprocess_fp32_auto"], "{:.1f} s")
+    record("e/threads_speedup_inprocess", med["inprocess_bf16_1thread"] / med["inprocess_bf16_auto"], "{:.2f}x")
+    record("e/threads_speedup_cli", med["cli_1thread"] / med["cli_auto"], "{:.2f}x")
+    record("e/trial_fp32_over_bf16", med["inprocess_fp32_auto"] / med["inprocess_bf16_auto"], "{:.2f}x")
+    for name in ("inprocess_bf16_auto", "inprocess_fp32_auto"):
+        record(f"e/{name}_train_steps", steps[name], "{:.0f} Adam steps")
 
 
 SECTIONS = {"a": bench_relabel, "b": bench_merged, "c": bench_training, "d": bench_peft, "e": bench_trial}

@@ -202,6 +202,9 @@ def memory_parts(cfg: Any) -> list[tuple[str, int, str]]:
                       cfg.scheme.surf.unlabelled_ratio * per_round * 2 * (seg + 2 * cfg.scheme.surf.crop) * width * 4,
                       "SURF's unlabelled pairs of one round"))
     if cfg.mode == "online":
+        if cfg.online.reward == "learned" and cfg.oracle.kind == "human":  # flora.online.human.qpos_log
+            parts.append(("online.steps", cfg.online.steps * s.nq * 8,
+                          "the qpos log a person's clips are rendered from (online.steps x nq float64)"))
         a = cfg.agent.resolved(s.suite)
         sac = 5 * (a["layers"] * a["hidden"] ** 2 + (2 * s.obs_dim + s.act_dim) * a["hidden"])
         parts += [("online.steps", cfg.online.steps * step_bytes, "the replay buffer (online.steps rows)"),

@@ -52,6 +52,40 @@ def use_bf16(requested: bool) -> bool:
     return bool(requested) and cpu_has_fast_bf16()
 
 
+# ------------------------------------------------------------------------------------------------ threads
+def resolve_threads(requested: int) -> int:
+    """torch intra-op threads for ``resources.learner_threads``: a count as given; 0 (auto) is
+    ``$OMP_NUM_THREADS`` where it is set (Ray sets it in every actor to the CPUs the actor reserved, at least 1),
+    else every CPU this process may run on. Resolved in the process that computes, like the device.
+
+    Why auto is safe as the reward learner's default: its matmuls split their rows, never their reductions, across
+    threads, so an offline trial on 1 and on 2 threads is bitwise the same (tests/unit/test_threads.py), and the
+    count only changes the wall time (a walker trial about 1.6x faster on 2 cores than on 1, bench/reward.py (e)).
+    SAC's batch reductions do split, so an online trial takes one thread unless told otherwise
+    (:mod:`flora.online.trial`).
+    """
+    n = int(requested)
+    if n > 0:
+        return n
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def set_threads(requested: int) -> int:
+    """``torch.set_num_threads`` (process-wide) with :func:`resolve_threads`'s count; returns the count."""
+    import torch
+
+    n = resolve_threads(requested)
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n
+
+
 # ------------------------------------------------------------------------------------------------ devices
 DEVICES = ("auto", "cpu", "cuda")
 

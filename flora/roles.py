@@ -155,7 +155,8 @@ class LearnerSpec:
     from that checkpoint (flora format or the paper authors' folder) and frozen under the adapter.
     ``d_orig_path`` is the stored original-preference dataset, needed by the co-training scheme.
     ``device`` is ``resources.device`` as asked (auto | cpu | cuda); the process that builds the learner resolves
-    it (:func:`flora.hardware.resolve_device`), since only it knows which GPUs it sees.
+    it (:func:`flora.hardware.resolve_device`), since only it knows which GPUs it sees; ``threads`` likewise
+    (:func:`flora.hardware.resolve_threads`, 0 = auto: under Ray, the CPUs the learner reserved).
     """
 
     psi0_dir: str
@@ -167,7 +168,7 @@ class LearnerSpec:
     scheme: SchemeConfig
     segment: int
     seed: int
-    threads: int = 1
+    threads: int = 0
     d_orig_path: str = ""
     device: str = "cpu"
 

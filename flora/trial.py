@@ -191,17 +191,42 @@ class TrialCoordinator:
         return epic_canon(learner.reward, data[1], c.eval.epic_action_samples, c.eval.discount,
                           bank_streams(c.bank.seed).rng("epic"))
 
+    def _psi0_eval_key(self, kind: str, psi0: Path) -> str:
+        c = self.cfg
+        files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in psi0.iterdir() if f.is_file())
+        return cache.key_of(kind, BANK_LAYOUT, str(psi0), files, to_dict(c.eval), c.query.segment, self.style,
+                            c.env.style_weight, c.bank.seed, c.bank.holdout)
+
     def psi0_metrics(self, psi0: Path, learner, data) -> dict[str, float]:
         """ψ0's metrics on the evaluation sets. A fresh adapter is an exact no-op (B = 0), so the learner
         scores as ψ0; the result depends only on ψ0 and the eval config, so it is cached beside ψ0 (checksummed,
         and its values checked on every read: a tampered file would silently change every trial's retention)."""
         from flora.bounds import check_metrics
 
-        c = self.cfg
-        files = sorted((f.name, f.stat().st_size, f.stat().st_mtime_ns) for f in psi0.iterdir() if f.is_file())
-        key = cache.key_of("psi0-eval", BANK_LAYOUT, str(psi0), files, to_dict(c.eval), c.query.segment, self.style, c.env.style_weight,
-                           c.bank.seed, c.bank.holdout)
+        key = self._psi0_eval_key("psi0-eval", psi0)
         return cache.cached_json("psi0-eval", key, lambda: self.evaluate(learner, data), check_metrics)
+
+    def psi0_canon(self, psi0: Path, learner, data) -> np.ndarray:
+        """ψ0's EPIC-canonical reward on the coverage set (:meth:`canon` of the fresh learner, which scores as
+        ψ0), cached under the same key as :meth:`psi0_metrics`: it is every trial's reference for ``epic/psi0``
+        and costs one reward pass of (1 + 2·``eval.epic_action_samples``) rows per coverage transition. Read back
+        without pickle, its shape and finiteness checked."""
+        from flora.errors import DataError
+
+        n = len(data[1][0])
+
+        def build(path: Path) -> None:
+            np.save(path, self.canon(learner, data), allow_pickle=False)
+
+        path = cache.cached_file("psi0-canon", self._psi0_eval_key("psi0-canon", psi0), ".npy", build)
+        try:
+            canon = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise DataError(f"{path}: unreadable cache entry ({exc}); delete {path.parent} to rebuild it") from None
+        if canon.shape != (n,) or canon.dtype != np.float64 or not np.all(np.isfinite(canon)):
+            raise DataError(f"{path}: expected {n} finite float64 values, got {canon.dtype} {canon.shape}; "
+                            f"delete {path.parent} to rebuild it")
+        return canon
 
     # ------------------------------------------------------------------ the trial
     def make_roles(self, bank, train, psi0: Path, d_orig: Path, held=None) -> tuple[Any, Any]:
@@ -243,7 +268,7 @@ class TrialCoordinator:
         learner, oracle = self.make_roles(bank, train, psi0, d_orig, held)
         data = self.eval_data(held)
         before = self.psi0_metrics(psi0, learner, data)
-        psi0_canon = self.canon(learner, data)  # the adapter starts as an exact no-op: this is ψ0's
+        psi0_canon = self.psi0_canon(psi0, learner, data)  # the adapter starts as an exact no-op: this is ψ0's
         probe = self.probe_inputs(held)
         probe_psi0 = learner.reward(probe["inputs"])
         history = self.fit(learner, oracle, train)

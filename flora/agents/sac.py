@@ -23,7 +23,9 @@ Why it is faster than a textbook implementation (measured in ``bench/agent.py``)
   critic weight gradients that would be thrown away;
 * optional bfloat16 autocast for the matmuls (AMX on this CPU); losses, targets and optimiser
   state stay float32;
-* the target network update is one fused ``torch._foreach_lerp_`` over all tensors.
+* the target network update is one fused ``torch._foreach_lerp_`` over all tensors;
+* the narrow output layers get their gradients from faster kernels, bit for bit (:class:`_OutputLayer`), and the
+  temperature's from its closed form, bit for bit, with no autograd graph.
 """
 
 from __future__ import annotations
@@ -99,13 +101,47 @@ class BatchedMLP(nn.Module):
             if detach:
                 w, b = w.detach(), b.detach()
             if j < last:
-                x = F.relu(torch.baddbmm(b, x, w))
+                x = torch.baddbmm(b, x, w).relu_()  # in place: baddbmm's backward never reads its output
             else:
                 # The output layer always runs in fp32: Q-values of ~100 in bf16 would carry ~0.4 of
                 # rounding noise, the size of a per-step reward, into every TD target.
                 with torch.autocast(x.device.type, enabled=False):
-                    x = torch.baddbmm(b, x.float(), w)
+                    x = _OutputLayer.apply(x.float(), w, b)
         return x
+
+
+class _OutputLayer(torch.autograd.Function):
+    """``baddbmm(b, x, w)`` for a narrow output layer (w (n, H, 1) or (n, H, 2 D_a)), with the gradients autograd
+    would give, bit for bit, from faster kernels.
+
+    With so few output columns the CPU ``bmm`` calls of ``baddbmm``'s autograd formula run a slow path (~80-110 µs
+    for the twin critics' (2, 256, 256) x (2, 256, 1) products on one thread, where a broadcast multiply of the
+    same size takes ~6 µs). Here dW = x^T g is computed as (g^T x)^T, whose kernel sums the same terms in the same
+    order (~10 µs), and the one-column dx = g w^T, one product per entry, as a broadcast multiply. The forward stays
+    ``baddbmm``: the faster kernels tried add the bias in another order. ``tests/unit/test_sac_speed_equivalence.py``
+    pins the three gradients to autograd's, bit for bit.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x if ctx.needs_input_grad[1] else None, w if ctx.needs_input_grad[0] else None)
+        return torch.baddbmm(b, x, w)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, w = ctx.saved_tensors
+        gx = gw = gb = None
+        if ctx.needs_input_grad[0]:
+            if w.shape[-1] == 1:
+                # + 0.0: the bmm sums from +0, so a -0 product comes out +0; this keeps even the zeros' signs
+                gx = torch.mul(g, w.transpose(1, 2)).add_(0.0)
+            else:
+                gx = torch.bmm(g, w.transpose(1, 2))
+        if ctx.needs_input_grad[1]:
+            gw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)
+        if ctx.needs_input_grad[2]:
+            gb = g.sum(1, keepdim=True)  # what autograd's sum_to makes of the broadcast bias
+        return gx, gw, gb
 
 
 class SAC:
@@ -127,7 +163,7 @@ class SAC:
         self.actor = BatchedMLP(1, p.obs_dim, p.hidden, p.layers, 2 * p.act_dim, self.gen).to(self.device)
         self.log_alpha = torch.tensor(math.log(p.init_temperature), requires_grad=True, device=self.device)
         self.target_entropy = -float(p.act_dim)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=p.lr, foreach=True)
+        self.actor_opt = self._adam(self.actor.parameters(), p.lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=p.alpha_lr, betas=(0.9, 0.999))
         self.reset_critic()
         self.updates = 0
@@ -141,7 +177,14 @@ class SAC:
         self.critic_target.load_state_dict(self.critic.state_dict())
         for t in self.critic_target.parameters():
             t.requires_grad_(False)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.p.lr, foreach=True)
+        self.critic_opt = self._adam(self.critic.parameters(), self.p.lr)
+
+    def _adam(self, params, lr: float) -> torch.optim.Adam:
+        """Adam for the networks (PyTorch's defaults otherwise, as the reference), the multi-tensor kernel. The fused
+        one makes one pass over parameters, gradients and moments where this one makes seven (on one CPU thread
+        ~90 µs instead of ~220 µs per critic step, ~9% of a bf16 update) but rounds differently, by about an ulp a
+        step, and training amplifies that: runs would no longer repeat those of before bit for bit."""
+        return torch.optim.Adam(params, lr=lr, foreach=True)
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -216,10 +259,11 @@ class SAC:
         actor_loss.backward()
         self.actor_opt.step()
 
-        # the reference's α loss uses α, not log α (docs/reference-notes.md, 'SAC')
-        alpha_loss = (self.alpha * (-logp.detach() - self.target_entropy)).mean()
-        self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        # The reference's α loss uses α, not log α (docs/reference-notes.md, 'SAC'): L = mean(α (-logp - H)).
+        # Its gradient in closed form, dL/dlog α = sum((-logp - H) / B) α, is what autograd computes, in its
+        # order (mean's backward scales by 1/B, exactly; mul's sums; exp's multiplies by α), without a graph.
+        with torch.no_grad():
+            self.log_alpha.grad = ((-logp.detach() - self.target_entropy) / logp.shape[0]).sum() * alpha
         self.alpha_opt.step()
 
         self.updates += 1

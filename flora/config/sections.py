@@ -282,8 +282,10 @@ class ResourcesConfig:
         "Ray GPUs reserved for the reward learner (fractions share a card)"))
     oracle_cpus: Float = Field(default=0.1, ge=0, description="Ray CPUs reserved for the oracle")
     coordinator_cpus: Float = Field(default=0.1, ge=0, description="Ray CPUs reserved for the trial's coordinator")
-    learner_threads: Int = Field(default=1, ge=1, description=(
-        "torch intra-op threads; fixed so inline and Ray runs agree bitwise"))
+    learner_threads: Int = Field(default=0, ge=0, description=(
+        "torch intra-op threads of the reward learner and, online, the SAC agent: 0 = auto, offline "
+        "$OMP_NUM_THREADS (which Ray sets to the CPUs a role reserved) or else every CPU of the process, since an "
+        "offline trial gives bitwise the same numbers on any count; online 1, since SAC's numbers depend on it"))
     max_restarts: Int = Field(default=2, ge=0, description="env-worker restarts after a crash")
     device: Device = Field(default="auto", description=(
         "where the reward learner (training, relabelling, evaluation) and, online, the SAC agent and its replay "

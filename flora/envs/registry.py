@@ -16,6 +16,8 @@ class TaskSpec:
       episode_len: steps per episode (1000 DMC, no action repeat; 500 Meta-World).
       styles: the style reward names this task reports in ``info["styles"]``; default_style: the paper's.
       aliases: other accepted names (``walker``).
+      nq: MuJoCo's generalised-position width (``qpos``), what a clip of the task is rendered from; known here so
+        a trial's qpos log can be sized before any simulator loads (tests/unit/test_envs.py checks it).
     """
 
     name: str
@@ -26,17 +28,18 @@ class TaskSpec:
     styles: tuple[str, ...]
     default_style: str
     aliases: tuple[str, ...] = ()
+    nq: int = 0
 
 
 _MW_STYLES = ("metaworld/hand_x", "metaworld/slow_hand")
 
 TASKS: tuple[TaskSpec, ...] = (
-    TaskSpec("walker-walk", "dm_control", 24, 6, 1000, ("walker/height", "walker/upright"), "walker/height", ("walker",)),
-    TaskSpec("cheetah-run", "dm_control", 17, 6, 1000, ("cheetah/head_height", "cheetah/rootz"), "cheetah/head_height", ("cheetah",)),
-    TaskSpec("quadruped-walk", "dm_control", 78, 12, 1000, ("quadruped/torso_height",), "quadruped/torso_height", ("quadruped",)),
-    TaskSpec("button-press", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-v3",)),
-    TaskSpec("button-press-wall", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-wall-v3",)),
-    TaskSpec("drawer-close", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("drawer-close-v3",)),
+    TaskSpec("walker-walk", "dm_control", 24, 6, 1000, ("walker/height", "walker/upright"), "walker/height", ("walker",), nq=9),
+    TaskSpec("cheetah-run", "dm_control", 17, 6, 1000, ("cheetah/head_height", "cheetah/rootz"), "cheetah/head_height", ("cheetah",), nq=9),
+    TaskSpec("quadruped-walk", "dm_control", 78, 12, 1000, ("quadruped/torso_height",), "quadruped/torso_height", ("quadruped",), nq=23),
+    TaskSpec("button-press", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-v3",), nq=10),
+    TaskSpec("button-press-wall", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("button-press-wall-v3",), nq=10),
+    TaskSpec("drawer-close", "metaworld", 39, 4, 500, _MW_STYLES, "metaworld/hand_x", ("drawer-close-v3",), nq=10),
 )
 
 _BY_NAME = {t.name: t for t in TASKS} | {a: t for t in TASKS for a in t.aliases}

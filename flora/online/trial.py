@@ -108,7 +108,10 @@ class OnlineTrial:
         c, s = self.cfg, self.spec
         if self.learned:
             check_psi0(c)  # before the replay buffer, env and SAC are built: a named ψ0 must be this trial's
-        threads = c.resources.learner_threads
+        # Auto (0) is one thread here, not every core: SAC's batch reductions split across threads, so unlike the
+        # reward learner's its numbers depend on the count (a 256-wide cheetah run on 1 and on 2 threads differs
+        # within 800 updates), and one fixed count keeps an inline run equal to the same run on Ray.
+        threads = c.resources.learner_threads or 1
         # the agent and its buffer share one device, so batches never cross; the CPU keeps its old code paths
         self.device = resolve_device(c.resources.device)
         self.agent = SAC(sac_params(c, s.obs_dim, s.act_dim, s.suite), self.streams.seed("agent"), threads=threads,

@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from flora.config import AdapterConfig, RewardConfig, SchemeConfig, TrialConfig
-from flora.hardware import bf16_on, resolve_device
+from flora.hardware import bf16_on, resolve_device, set_threads
+from flora.rewards.adam import Adam
 from flora.rewards.adapters import Adapter, make_adapter
 from flora.rewards.adapters.base import adapted_state
 from flora.rewards.bradley_terry import pair_logits
@@ -44,7 +45,7 @@ class RewardLearner:
       ensemble: ψ0; the adapter is attached to it *in place* (see :func:`build_learner` for a copying factory).
       adapter: an unattached adapter. scheme: a training scheme. cfg: optimiser and schedule.
       seed: seeds the learner's ``numpy.random.Generator`` (permutations, SURF crops).
-      threads: ``torch.set_num_threads(threads)`` (process-wide): a fixed count makes runs bitwise
+      threads: torch intra-op threads, process-wide (:func:`flora.hardware.set_threads`: 0 = auto); a fixed count makes runs bitwise
         reproducible across processes (inline vs Ray executors).
       bf16: train under bfloat16 autocast where ``device`` multiplies bf16 (:func:`flora.hardware.bf16_on`; see
         bench/reward.py (c) for the speed/accuracy trade).
@@ -59,7 +60,7 @@ class RewardLearner:
     def __init__(self, ensemble: RewardEnsemble, adapter: Adapter, scheme: TrainingScheme, cfg: RewardConfig,
                  seed: int, threads: int = 1, *, bf16: bool = False, max_unlabelled: int = 100_000,
                  device: torch.device | str = "cpu"):
-        torch.set_num_threads(int(threads))
+        set_threads(threads)
         self.device = torch.device(device)
         self.ensemble, self.adapter, self.scheme, self.cfg = ensemble, adapter, scheme, cfg
         self.bf16, self.max_unlabelled = bf16_on(self.device, bf16), int(max_unlabelled)
@@ -69,7 +70,7 @@ class RewardLearner:
         ensemble.to(self.device)
         self.device = ensemble.device  # with its index ("cuda" -> "cuda:0"), so it compares equal to a tensor's
         self._params = adapter.trainable_parameters()
-        self.optimizer = torch.optim.Adam(self._params, lr=cfg.lr)
+        self.optimizer = Adam(self._params, lr=cfg.lr)  # torch.optim.Adam's update, without importing dynamo
         self.rng = make_rng(int(seed), "learner", "train")  # a key of its own: never the adapter's init stream
         self.labelled: Preferences | None = None
         self.unlabelled: PairBatch | None = None

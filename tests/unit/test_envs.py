@@ -62,6 +62,7 @@ def test_spaces_dtypes_and_info(env_of, name):
     assert terminated is False and truncated is False
     with pytest.raises(ValueError, match="shape"):
         env.step(np.zeros(task.act_dim + 1, np.float32))
+    assert env.mj()[1].qpos.shape == (task.nq,)  # the table sizes qpos logs before a simulator loads
 
 
 @pytest.mark.parametrize("name", ALL)

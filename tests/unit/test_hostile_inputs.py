@@ -214,6 +214,20 @@ def test_every_integer_field_has_a_documented_limit():
     assert all(len(why) > 20 for _, why in INT_LIMITS.values())
 
 
+def test_an_online_human_trial_counts_its_qpos_log_in_the_memory_check():
+    """A person's clips are rendered from the qpos of every step (flora.online.human.QposLog): 8 bytes x nq x
+    online.steps, 72 MB for a 1M-step walker run, which the memory check must see before the run starts."""
+    from flora.bounds import memory_parts
+    from flora.config import trial_config
+
+    base = {"mode": "online", "env": {"name": "walker"}, "online": {"steps": 1_000_000}}
+    human = trial_config({**base, "oracle": {"kind": "human"}})
+    scripted = trial_config(base)
+    qpos = [b for k, b, what in memory_parts(human) if "qpos" in what]
+    assert qpos == [1_000_000 * 9 * 8]
+    assert not [b for k, b, what in memory_parts(scripted) if "qpos" in what]
+
+
 def test_the_memory_limit_is_the_trial_machines_when_the_driver_is_told(monkeypatch):
     """A driver validating for bigger cluster workers sets FLORA_MEMORY_GIB; a bad value is named."""
     from flora.bounds import check_memory, machine_memory

@@ -249,4 +249,11 @@ def test_online_psi0_run_builds_the_same_learner_and_teacher_as_the_bank_one(tmp
 
     offline = KeepingRoles()
     pretrain_psi0(cfg, synthetic_bank(spec.obs_dim, spec.act_dim, 2, 30, spec.styles), tmp_path / "psi0", offline)
-    assert offline.learner_specs == online.learner_specs and offline.oracle_specs == online.oracle_specs
+    # the one difference: the online run computes on one thread, since SAC shares its process and SAC's numbers
+    # depend on the count (flora.online.trial); the bank run's learner takes auto, which changes no reward number
+    # (tests/unit/test_threads.py)
+    assert [s.threads for s in offline.learner_specs] == [0]
+    import dataclasses
+
+    assert [dataclasses.replace(s, threads=1) for s in offline.learner_specs] == online.learner_specs
+    assert offline.oracle_specs == online.oracle_specs

@@ -92,3 +92,42 @@ def test_alpha_dial_zero_is_psi0(run):
     for k in ("pref_acc/original", "pref_acc/target", "epic/original"):
         assert zero[k] == pytest.approx(result["psi0"]["metrics"][k], abs=1e-6)
         assert one[k] == pytest.approx(result["metrics"][k], abs=1e-6)
+
+
+@pytest.mark.e2e
+def test_psi0s_canonical_reward_is_cached_with_its_metrics_and_checked_on_read(run, cache, monkeypatch):
+    """ψ0's EPIC canon is every trial's reference for epic/psi0: computed once per (ψ0, eval config), and a cached
+    copy that is not the right number of finite float64 values is refused, naming the file."""
+    import numpy as np
+
+    from flora import cache as flora_cache
+    from flora.errors import DataError
+    from flora.trial import TrialCoordinator
+
+    from pathlib import Path
+
+    first, _ = run(seed=5)
+    # the entry this trial used (the module's other trials share the cache, some with other eval configs)
+    key = TrialCoordinator(trial_config(first["config"]))._psi0_eval_key("psi0-canon", Path(first["psi0"]["path"]))
+    newest = cache / "psi0-canon" / key
+    (npy,) = newest.glob("*.npy")
+    canon = np.load(npy, allow_pickle=False)
+    assert canon.dtype == np.float64 and canon.ndim == 1 and np.all(np.isfinite(canon))
+
+    def recomputed(*args, **kwargs):
+        raise AssertionError("ψ0's canon was computed again")
+
+    with monkeypatch.context() as m:
+        m.setattr(TrialCoordinator, "canon", recomputed)
+        again, _ = run(seed=5)
+    assert again["metrics"]["epic/psi0"] == first["metrics"]["epic/psi0"]
+    np.save(npy, canon[:-1], allow_pickle=False)
+    flora_cache.write_sums(newest)  # even with matching sums, a short array is refused
+    with pytest.raises(DataError, match=r"psi0-canon.*expected \d+ finite float64 values"):
+        run(seed=5)
+    np.save(npy, np.where(np.arange(canon.size) == 0, np.nan, canon), allow_pickle=False)
+    flora_cache.write_sums(newest)
+    with pytest.raises(DataError, match="finite"):
+        run(seed=5)
+    np.save(npy, canon, allow_pickle=False)
+    flora_cache.write_sums(newest)

@@ -239,10 +239,12 @@ class ComposedReward:
     merged into the weights while the weights stay fixed.
     """
 
-    def __init__(self, psi0: "RewardEnsemble", targets: str = "hidden", threads: int = 1):
+    def __init__(self, psi0: "RewardEnsemble", targets: str = "hidden", threads: int = 0):
         import copy
 
-        torch.set_num_threads(int(threads))
+        from flora.hardware import set_threads
+
+        set_threads(threads)  # 0 = auto
         self.ensemble = copy.deepcopy(psi0)
         self.library = AdapterLibrary(targets)
         self.library.attach(self.ensemble)

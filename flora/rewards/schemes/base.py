@@ -65,6 +65,14 @@ class QueryNeeds:
         return pairs.window(self.window_start, self.window_start + self.window_len)
 
 
+class Optimizer(Protocol):
+    """What a scheme asks of the learner's optimiser (:class:`flora.rewards.adam.Adam`, or any ``torch.optim`` one)."""
+
+    def zero_grad(self, set_to_none: bool = True) -> None: ...
+
+    def step(self) -> object: ...
+
+
 @dataclass
 class FitContext:
     """What a scheme may touch. Built by the learner; never leaves it.
@@ -80,7 +88,7 @@ class FitContext:
     """
 
     ensemble: RewardEnsemble
-    optimizer: torch.optim.Optimizer
+    optimizer: Optimizer
     params: list[nn.Parameter]
     cfg: RewardConfig
     bf16: bool = False
