@@ -84,7 +84,7 @@ def main() -> int:
     print(f"  other    {max(other, 0) * 1000:8.1f} ms total  (config building, bookkeeping)")
     bg = t.get("mlflow_background", 0.0)
     print(f"  (off the controller's path: {bg * 1000:.1f} ms of MLflow writes on the background thread = "
-          f"{100 * bg / trial:.2f} %, on the core the single-threaded trial leaves free)")
+          f"{100 * bg / trial:.2f} %, competing with the trial for the CPUs its threads use)")
     print(f"overhead (ask + tell + storage + mlflow) = {100 * over / trial:.2f} % of trial time (target <= 2 %)")
     ran = n - result.reused
     print(f"  of which {result.reused} reused trials (told without running): {t['reuse'] * 1000:.1f} ms; the {ran} trials "
