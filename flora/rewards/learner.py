@@ -45,8 +45,8 @@ class RewardLearner:
       ensemble: ψ0; the adapter is attached to it *in place* (see :func:`build_learner` for a copying factory).
       adapter: an unattached adapter. scheme: a training scheme. cfg: optimiser and schedule.
       seed: seeds the learner's ``numpy.random.Generator`` (permutations, SURF crops).
-      threads: torch intra-op threads, process-wide (:func:`flora.hardware.set_threads`: 0 = auto); a fixed count makes runs bitwise
-        reproducible across processes (inline vs Ray executors).
+      threads: torch intra-op threads, process-wide (:func:`flora.hardware.set_threads`: 0 = auto). The count
+        changes no number of the learner's (tests/unit/test_threads.py), only its speed.
       bf16: train under bfloat16 autocast where ``device`` multiplies bf16 (:func:`flora.hardware.bf16_on`; see
         bench/reward.py (c) for the speed/accuracy trade).
       max_unlabelled: the unlabelled pool keeps the newest this many pairs (SURF's ring buffer).
