@@ -1,7 +1,7 @@
 """Content-addressed cache for banks, ψ0 checkpoints and their evaluations.
 
 Layout: ``$FLORA_CACHE`` (default ``.flora/cache`` under the working directory) holds one directory per
-entry, ``<kind>/<key>/``: a file entry is ``<kind>/<key>/<key><suffix>`` (banks, D_orig, ψ0 metrics), a
+entry, ``<kind>/<key>/``: a file entry is ``<kind>/<key>/<key><suffix>`` (banks, D_orig, ψ0 metrics and EPIC reference), a
 directory entry is the directory itself (ψ0 checkpoints). Keys hash the config that produced the entry, so
 a changed config never reuses a stale entry.
 
@@ -164,5 +164,24 @@ def cached_json(kind: str, key: str, build: Callable[[], Any], check: Callable[[
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DataError(f"{path}: unreadable cache entry ({exc}); delete {path.parent} to rebuild it") from None
+        raise _unreadable(path, exc) from None
     return check(str(path), value)
+
+
+def cached_array(kind: str, key: str, build: Callable[[], Any], check: Callable[[str, Any], Any]) -> Any:
+    """:func:`cached_json` for one numpy array, stored as ``.npy`` and read without pickle."""
+    import numpy as np
+
+    def write(path: Path) -> None:
+        np.save(path, check(f"computed {kind} value", build()), allow_pickle=False)
+
+    path = cached_file(kind, key, ".npy", write)
+    try:
+        value = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise _unreadable(path, exc) from None
+    return check(str(path), value)
+
+
+def _unreadable(path: Path, exc: BaseException) -> DataError:
+    return DataError(f"{path}: unreadable cache entry ({exc}); delete {path.parent} to rebuild it")

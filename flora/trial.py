@@ -209,24 +209,19 @@ class TrialCoordinator:
     def psi0_canon(self, psi0: Path, learner, data) -> np.ndarray:
         """ψ0's EPIC-canonical reward on the coverage set (:meth:`canon` of the fresh learner, which scores as
         ψ0), cached under the same key as :meth:`psi0_metrics`: it is every trial's reference for ``epic/psi0``
-        and costs one reward pass of (1 + 2·``eval.epic_action_samples``) rows per coverage transition. Read back
-        without pickle, its shape and finiteness checked."""
+        and costs one reward pass of (1 + 2·``eval.epic_action_samples``) rows per coverage transition. Its shape
+        and finiteness are checked before it is written and after every read."""
         from flora.errors import DataError
 
         n = len(data[1][0])
 
-        def build(path: Path) -> None:
-            np.save(path, self.canon(learner, data), allow_pickle=False)
+        def check(source: str, canon: np.ndarray) -> np.ndarray:
+            if canon.shape != (n,) or canon.dtype != np.float64 or not np.all(np.isfinite(canon)):
+                raise DataError(f"{source}: expected {n} finite float64 values, got {canon.dtype} {canon.shape}")
+            return canon
 
-        path = cache.cached_file("psi0-canon", self._psi0_eval_key("psi0-canon", psi0), ".npy", build)
-        try:
-            canon = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DataError(f"{path}: unreadable cache entry ({exc}); delete {path.parent} to rebuild it") from None
-        if canon.shape != (n,) or canon.dtype != np.float64 or not np.all(np.isfinite(canon)):
-            raise DataError(f"{path}: expected {n} finite float64 values, got {canon.dtype} {canon.shape}; "
-                            f"delete {path.parent} to rebuild it")
-        return canon
+        return cache.cached_array("psi0-canon", self._psi0_eval_key("psi0-canon", psi0),
+                                  lambda: self.canon(learner, data), check)
 
     # ------------------------------------------------------------------ the trial
     def make_roles(self, bank, train, psi0: Path, d_orig: Path, held=None) -> tuple[Any, Any]:

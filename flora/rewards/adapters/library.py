@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from flora.hardware import set_threads
 from flora.rewards.adapters.base import MergeableLinear, WrappedLayers, adapted_state, check_state, require_attached
 from flora.rewards.adapters.lora import resolve_targets
 
@@ -241,8 +242,6 @@ class ComposedReward:
 
     def __init__(self, psi0: "RewardEnsemble", targets: str = "hidden", threads: int = 0):
         import copy
-
-        from flora.hardware import set_threads
 
         set_threads(threads)  # 0 = auto
         self.ensemble = copy.deepcopy(psi0)
