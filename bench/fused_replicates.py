@@ -12,7 +12,8 @@ shapes flora trains, forward + backward of a 3-layer MLP, S = 3 seeds, both ways
 
 and prints separate / fused (> 1: fusing is faster). ``--device cuda`` runs the same on a GPU.
 
-Run: ``.venv/bin/python bench/fused_replicates.py [--threads 1] [--seeds 3] [--device cpu|cuda] [--repeats 3]``
+Run: ``.venv/bin/python bench/fused_replicates.py [--threads 1] [--seeds 3] [--device cpu|cuda] [--repeats 3]
+[--shapes sac-cpu,reward] [--work 0.2]``
 """
 
 from __future__ import annotations
@@ -57,10 +58,10 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def measure(name: str, seeds: int, device: torch.device, repeats: int) -> float:
+def measure(name: str, seeds: int, device: torch.device, repeats: int, work: float = 1.0) -> float:
     rows, width = SHAPES[name]
     x, ws, bs = _mlp(seeds, rows, width, device, torch.Generator().manual_seed(0))
-    calls = max(3, int(3e8 // (rows * width * seeds)))  # about the same work per timing whatever the shape
+    calls = max(3, int(work * 3e8 // (rows * width * seeds)))  # calls per timing; --work scales them
     best = {"fused": float("inf"), "separate": float("inf")}
     for fn in (fused, separate):  # warm-up: kernel selection, allocator
         fn(x, ws, bs)
@@ -84,13 +85,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--shapes", default=",".join(SHAPES), help=f"comma-separated, of {', '.join(SHAPES)}")
+    ap.add_argument("--work", type=float, default=1.0,
+                    help="scales the calls per timing (0.2 on a slow CPU: the paper's shape runs minutes)")
     a = ap.parse_args(argv)
+    shapes = a.shapes.split(",")
+    unknown = [s for s in shapes if s not in SHAPES]
+    if unknown or a.work <= 0:
+        ap.error(f"--shapes: unknown {', '.join(unknown)}" if unknown else f"--work must be > 0, got {a.work}")
     torch.set_num_threads(a.threads)
     device = torch.device(a.device)
     what = torch.cuda.get_device_name(0) if device.type == "cuda" else f"CPU, {a.threads} thread(s)"
     print(f"{a.seeds} seeds, forward + backward of a 3-layer MLP, best of {a.repeats}: {what}")
-    for name in SHAPES:
-        measure(name, a.seeds, device, a.repeats)
+    for name in shapes:
+        measure(name, a.seeds, device, a.repeats, a.work)
     return 0
 
 
