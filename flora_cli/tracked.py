@@ -7,6 +7,8 @@ import argparse
 from typing import Any
 
 from flora.errors import ConfigError
+from flora.signals import interrupts_raise
+
 
 def add_tracking_args(parser: Any, kind: str) -> None:
     """``--tracking-uri`` and ``--experiment`` of ``flora adapt`` / ``flora train``."""
@@ -31,10 +33,6 @@ def _interrupted(exc: BaseException) -> bool:
         seen.add(id(e))
         e = e.__cause__ or e.__context__
     return False
-
-
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
 
 
 class TrackedRun:
@@ -104,30 +102,23 @@ class TrackedRun:
 
         @contextmanager
         def scope():
-            import signal
-            import threading
-
-            previous = None
-            if threading.current_thread() is threading.main_thread():
-                previous = signal.signal(signal.SIGTERM, _raise_interrupt)  # `kill` ends the run KILLED too
-            try:
-                yield self
-                if not self.finished:  # a path that returned without logging its results must not look complete
-                    self._abort("FAILED", "the command ended before its results were logged")
-            except KeyboardInterrupt:
-                self._abort("KILLED", "interrupted")
-                raise
-            except BaseException as exc:
-                if _interrupted(exc):  # Ctrl-C or SIGTERM inside an extension's import: an ImportError around it
+            with interrupts_raise():  # `kill` ends the run KILLED too, and no interrupt is swallowed on the way
+                try:
+                    yield self
+                    if not self.finished:  # a path that returned without logging its results must not look complete
+                        self._abort("FAILED", "the command ended before its results were logged")
+                except KeyboardInterrupt:
                     self._abort("KILLED", "interrupted")
-                    raise KeyboardInterrupt("interrupted") from exc
-                self._abort("FAILED", f"{type(exc).__name__}: {exc}")
-                raise
-            finally:
-                if previous is not None:
-                    signal.signal(signal.SIGTERM, previous)
-                if self.tracker is not None:
-                    self.tracker.close()
+                    raise
+                except BaseException as exc:
+                    if _interrupted(exc):  # Ctrl-C or SIGTERM inside an extension's import: an ImportError around it
+                        self._abort("KILLED", "interrupted")
+                        raise KeyboardInterrupt("interrupted") from exc
+                    self._abort("FAILED", f"{type(exc).__name__}: {exc}")
+                    raise
+                finally:
+                    if self.tracker is not None:
+                        self.tracker.close()
 
         return scope()
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Sequence
 
 from flora.errors import FloraError
+from flora.signals import interrupts_raise
 from orchestration.store_layout import STORAGE_ENV, TRACKING_ENV
 
 if TYPE_CHECKING:
@@ -92,10 +92,6 @@ def _executor(args, max_concurrency: int):
     return RayExecutor(max_concurrency, reuse_hosts=bool(getattr(args, "warm_hosts", True)))
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
 def _default_label_queue(storage: str) -> Callable[[], None]:
     """Human-oracle trials whose ``oracle.queue`` is '' queue their pairs in the sweep's Optuna database when that is
     Postgres (its tables are prefixed ``flora_label_``, so they sit beside Optuna's), so that annotators elsewhere
@@ -141,27 +137,26 @@ def cmd_sweep_run(args: argparse.Namespace) -> int:
 
     concurrency = 1 if args.executor == "inline" else (args.max_concurrency or sweep.max_concurrency)
     restore_queue = _default_label_queue(storage)
-    previous = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _raise_interrupt)  # SIGTERM -> the same clean stop as Ctrl-C
-    executor = controller = None
-    result: SweepResult | None
-    try:
-        executor = _executor(args, concurrency)
-        controller = SweepController(sweep, storage, tracking, executor, force=args.force)
-        result = controller.run()
-        code = 3 if result.missing else 0  # never 0 for a sweep short of its grid (SweepResult.missing)
-    except SweepAborted as exc:
-        result, code = getattr(controller, "result", None), _error(exc)
-    except FloraError as exc:
-        return _error(exc)
-    except KeyboardInterrupt:
-        print("flora: interrupted; rerun the same command to resume the sweep", file=sys.stderr)
-        return 130
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-        restore_queue()
-        if executor is not None:
-            executor.shutdown()
+    # SIGTERM -> the same clean stop as Ctrl-C, and an interrupt that lands in a callback is not swallowed
+    with interrupts_raise():
+        executor = controller = None
+        result: SweepResult | None
+        try:
+            executor = _executor(args, concurrency)
+            controller = SweepController(sweep, storage, tracking, executor, force=args.force)
+            result = controller.run()
+            code = 3 if result.missing else 0  # never 0 for a sweep short of its grid (SweepResult.missing)
+        except SweepAborted as exc:
+            result, code = getattr(controller, "result", None), _error(exc)
+        except FloraError as exc:
+            return _error(exc)
+        except KeyboardInterrupt:
+            print("flora: interrupted; rerun the same command to resume the sweep", file=sys.stderr)
+            return 130
+        finally:
+            restore_queue()
+            if executor is not None:
+                executor.shutdown()
     if result is not None:
         print(format_summary(result, sweep.directions, sweep.metric_names))
     return code
