@@ -90,10 +90,24 @@ def _open(page: CDP, url: str, name: str | None = "Ada") -> None:
     page.call("Page.navigate", url=url)
     page.wait_for("document.readyState === 'complete' && !!document.getElementById('save-name')")
     if name:  # the annotator's name, typed once
-        page.click("#name")
+        _click_until(page, "#name", "document.activeElement === document.getElementById('name')")
         page.call("Input.insertText", text=name)
-        page.click("#save-name")
-        assert page.eval("localStorage.getItem('flora-annotator')") == name
+        assert page.eval("document.getElementById('name').value") == name
+        _click_until(page, "#save-name", f"localStorage.getItem('flora-annotator') === {json.dumps(name)}")
+
+
+def _click_until(page: CDP, selector: str, done: str, tries: int = 5) -> None:
+    """Click ``selector`` until ``done`` holds. The page's first state poll can fill in the style's description
+    between measuring an element and clicking it, moving the element away from the click (seen in CI on a loaded
+    machine): a person would click again, and so does this, a bounded number of times."""
+    for _ in range(tries):
+        page.click(selector)
+        try:
+            page.wait_for(done, timeout=5)
+            return
+        except TimeoutError:
+            continue
+    raise AssertionError(f"{tries} clicks on {selector} never made {done} true")
 
 
 def _answer(page: CDP, k: int, label: str, how: str, timeout: float = 300) -> str:
