@@ -97,9 +97,9 @@ def _open(page: CDP, url: str, name: str | None = "Ada") -> None:
 
 
 def _click_until(page: CDP, selector: str, done: str, tries: int = 5) -> None:
-    """Click ``selector`` until ``done`` holds. The page's first state poll can fill in the style's description
-    between measuring an element and clicking it, moving the element away from the click (seen in CI on a loaded
-    machine): a person would click again, and so does this, a bounded number of times."""
+    """Click ``selector`` until ``done`` holds. A click at an element's measured centre can miss it: the page's
+    state poll fills in text above it and may move it in between (a missed name was seen in CI on a loaded
+    machine, cause not reproduced). A person would click again, and so does this, a bounded number of times."""
     for _ in range(tries):
         page.click(selector)
         try:
